@@ -1,0 +1,1 @@
+"""softstewart services: one package per process, plus the CLI and the in-process trainer."""

@@ -1,0 +1,213 @@
+"""Zenoh session and typed publish/subscribe helpers.
+
+Every process other than the router is a *client* of one router (peers do not
+relay for each other). Multicast scouting is off: endpoints are explicit, so a
+process on another machine joins by pointing ``--connect`` at the router.
+
+Subscribers decode on zenoh's thread and only hand over values; a payload that
+fails to decode (garbage, wrong type, wrong version) is counted and dropped,
+never raised into the callback.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Generic, TypeVar
+
+import msgspec
+import zenoh
+
+from shared import schemas
+from shared.topics import Topic, liveliness_key, topic
+
+M = TypeVar("M", bound=schemas.Msg)
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+class BusError(RuntimeError):
+    """The bus could not be reached or used (no router, bad endpoint)."""
+
+
+def make_config(
+    mode: str = "client",
+    connect: Iterable[str] = (DEFAULT_CONNECT,),
+    listen: Iterable[str] = (),
+) -> zenoh.Config:
+    """A zenoh config for ``mode`` with explicit endpoints and multicast scouting off."""
+    if mode not in ("client", "peer", "router"):
+        raise BusError(f"zenoh mode must be client, peer or router, got {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    connect = [c for c in connect if c]
+    listen = [x for x in listen if x]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "client":
+        # fail fast instead of retrying forever when no router is there
+        conf.insert_json5("connect/timeout_ms", "2000")
+        conf.insert_json5("connect/exit_on_failure", "true")
+    return conf
+
+
+def open_session(
+    connect: Iterable[str] = (DEFAULT_CONNECT,),
+    mode: str = "client",
+    listen: Iterable[str] = (),
+) -> zenoh.Session:
+    """Open a zenoh session; a missing router is a clear ``BusError``, not a traceback."""
+    connect = tuple(connect)
+    try:
+        return zenoh.open(make_config(mode, connect, listen))
+    except zenoh.ZError as e:
+        where = ", ".join(connect) or "(no endpoint)"
+        raise BusError(
+            f"cannot reach a zenoh router at {where}: {e}. Start one with `softstewart router` "
+            "or pass --connect tcp/HOST:PORT"
+        ) from None
+
+
+class Publisher(Generic[M]):
+    """Typed publisher for one topic; fills ``seq`` and ``stamp_ns`` when left at 0."""
+
+    def __init__(self, session: zenoh.Session, name: str, rig: str, clock: Callable[[], int] = time.time_ns):
+        self.topic: Topic = topic(name)
+        self.key = self.topic.key(rig)
+        self._pub = session.declare_publisher(self.key)
+        self._enc = msgspec.msgpack.Encoder()
+        self._seq = 0
+        self._clock = clock
+        self._lock = threading.Lock()
+
+    def put(self, msg: M) -> M:
+        if not isinstance(msg, self.topic.type):
+            raise TypeError(f"topic {self.topic.name} carries {self.topic.type.__name__}, got {type(msg).__name__}")
+        with self._lock:
+            self._seq += 1
+            fields = {}
+            if msg.seq == 0:
+                fields["seq"] = self._seq
+            if msg.stamp_ns == 0:
+                fields["stamp_ns"] = self._clock()
+            if fields:
+                msg = msgspec.structs.replace(msg, **fields)
+            self._pub.put(self._enc.encode(msg))
+        return msg
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except Exception:  # already closed with the session
+            pass
+
+
+class Subscriber(Generic[M]):
+    """Typed subscriber: decodes, counts and drops bad payloads, keeps the latest value.
+
+    ``on_msg`` (optional) runs on zenoh's thread: keep it to a hand-over (a queue
+    put, an Event set). ``latest()`` and ``wait_next()`` serve the service's own thread.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        name: str,
+        rig: str,
+        on_msg: Callable[[M], None] | None = None,
+    ):
+        self.topic: Topic = topic(name)
+        self.key = self.topic.key(rig)
+        self._dec = msgspec.msgpack.Decoder(self.topic.type)
+        self._on_msg = on_msg
+        self._cond = threading.Condition()
+        self._latest: M | None = None
+        self._latest_t = 0.0
+        self.received = 0
+        self.dropped = 0
+        self.last_error = ""
+        self._sub = session.declare_subscriber(self.key, self._handle)
+
+    def _handle(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = self._dec.decode(sample.payload.to_bytes())
+        except (msgspec.DecodeError, ValueError, TypeError) as e:
+            with self._cond:
+                self.dropped += 1
+                self.last_error = f"{self.topic.name}: {e}"
+            return
+        with self._cond:
+            self._latest = msg
+            self._latest_t = time.monotonic()
+            self.received += 1
+            self._cond.notify_all()
+        if self._on_msg is not None:
+            try:
+                self._on_msg(msg)
+            except Exception as e:  # a callback bug must not kill zenoh's thread
+                with self._cond:
+                    self.last_error = f"{self.topic.name} callback: {e!r}"
+
+    def latest(self, max_age_s: float | None = None) -> M | None:
+        """The newest message, or None if none arrived (or it is older than ``max_age_s``)."""
+        with self._cond:
+            if self._latest is None:
+                return None
+            if max_age_s is not None and time.monotonic() - self._latest_t > max_age_s:
+                return None
+            return self._latest
+
+    def age_s(self) -> float:
+        with self._cond:
+            return float("inf") if self._latest is None else time.monotonic() - self._latest_t
+
+    def wait_next(self, timeout_s: float) -> M | None:
+        """Block until a message newer than the current count arrives, or timeout (None)."""
+        with self._cond:
+            n = self.received
+            if not self._cond.wait_for(lambda: self.received > n, timeout=timeout_s):
+                return None
+            return self._latest
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
+
+
+def declare_alive(session: zenoh.Session, rig: str, service: str):
+    """A liveliness token ``softstewart/<rig>/alive/<service>``; it vanishes when the process dies."""
+    return session.liveliness().declare_token(liveliness_key(rig, service))
+
+
+def alive_services(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> set[str]:
+    """Names of the services whose liveliness tokens are present now."""
+    out: set[str] = set()
+    for reply in session.liveliness().get(liveliness_key(rig, "*"), timeout=timeout_s):
+        if reply.ok is not None:
+            out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return out
+
+
+def request(session: zenoh.Session, key: str, payload: dict, timeout_s: float = 2.0) -> dict:
+    """One JSON request/reply on a queryable, with a deadline. Raises BusError if nobody answers."""
+    replies = session.get(key, payload=json.dumps(payload).encode(), timeout=timeout_s)
+    for reply in replies:
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+        raise BusError(f"{key}: error reply {reply.err.payload.to_bytes()!r}")
+    raise BusError(f"no answer from {key} within {timeout_s:.1f} s (is the service running?)")
+
+
+def encode(msg: schemas.Msg) -> bytes:
+    return msgspec.msgpack.encode(msg)
+
+
+def decode(name: str, payload: bytes) -> schemas.Msg:
+    return msgspec.msgpack.decode(payload, type=topic(name).type)

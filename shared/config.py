@@ -1,0 +1,396 @@
+"""Typed, frozen configuration loaded from TOML, with the paper's presets (Table II).
+
+``load_config(preset, path, overrides)`` starts from the preset (``center`` or
+``arbitrary``, files in ``shared/presets/``), merges a user TOML file on top,
+then dotted overrides (``{"learner.samples": 512}``). Unknown keys and
+out-of-range values are errors that name the key (``ConfigError``).
+
+Units are in field names (``_m``, ``_rad``, ``_hz``, ``_s``) or comments.
+Sections are owned by the service named in their docstring.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+from msgspec import Meta
+
+PosFloat = Annotated[float, Meta(gt=0)]
+NonNegFloat = Annotated[float, Meta(ge=0)]
+UnitFloat = Annotated[float, Meta(ge=0, le=1)]
+PosInt = Annotated[int, Meta(gt=0)]
+NonNegInt = Annotated[int, Meta(ge=0)]
+
+DEG = math.pi / 180.0
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the offending key in the message."""
+
+
+class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class BusConfig(_Section):
+    """Zenoh endpoints and the rig namespace (all services)."""
+
+    rig: str = "sim"  # key-expression namespace: softstewart/<rig>/...
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)  # the router's
+
+
+class GeometryConfig(_Section):
+    """Rigid Stewart model of the platform (the paper's geometric model) and the plate."""
+
+    base_radius_m: PosFloat = 0.11  # strut attachment circle on the base
+    top_radius_m: PosFloat = 0.10  # strut attachment circle under the top plate
+    base_half_angle_rad: Annotated[float, Meta(gt=0, lt=1.0)] = 15 * DEG  # half the angle between a base pair
+    top_half_angle_rad: Annotated[float, Meta(gt=0, lt=1.0)] = 15 * DEG
+    plate_side_m: PosFloat = 0.24  # regular hexagon side (= circumradius)
+    puck_radius_m: PosFloat = 0.025  # 5 cm ring
+
+
+class ServoCalib(_Section):
+    """One servo + HSA strut: linear extension assumption L = nominal + rate * angle."""
+
+    id: Annotated[int, Meta(ge=0, le=252)] = 1
+    neutral_ticks: Annotated[int, Meta(ge=-1_048_575, le=1_048_575)] = 2048
+    nominal_len_m: PosFloat = 0.136  # Table I, new HSA
+    ext_rate_m_per_rad: PosFloat = 0.0123  # Table I, new HSA (12.3 mm/rad)
+    direction: Literal[-1, 1] = 1  # +1: positive rotation extends the strut
+
+
+def _default_servos() -> tuple[ServoCalib, ...]:
+    return tuple(ServoCalib(id=i + 1, direction=1 if i % 2 == 0 else -1) for i in range(6))
+
+
+class ActuationConfig(_Section):
+    """Command → tilt → IK → ticks chain and its safety limits (actuation; shared with the sim)."""
+
+    tilt_max_rad: Annotated[float, Meta(gt=0, le=0.35)] = 8 * DEG  # |action| = 1 ↦ this tilt
+    tilt_rate_max_rad_s: PosFloat = 2.0  # slew limit on commanded roll/pitch
+    smoothing: UnitFloat = 0.3  # weight of the previous command (Table II: 0.3 centre, 0.7 arbitrary)
+    command_timeout_s: PosFloat = 0.2  # no fresh command for this long → hold level
+    state_timeout_s: PosFloat = 0.5  # invalid state for this long → hold level
+    servos: tuple[ServoCalib, ...] = msgspec.field(default_factory=_default_servos)
+    port: str = ""  # serial device; empty → must be given on the command line
+    baud: PosInt = 1_000_000
+    telemetry_hz: PosFloat = 10.0
+    profile_velocity: NonNegInt = 0  # 0 = the servo's maximum
+    buckle_servo_ids: tuple[int, ...] = (1, 3, 5)  # three of six
+    buckle_offset_rad: float = 240 * DEG  # paper: neutral points extended by 240°
+    tick_limit: Annotated[int, Meta(gt=0, le=1_048_575)] = 16_384  # |goal - neutral| cap, ticks
+
+
+class RewardConfig(_Section):
+    """The paper's reward r = a P + b V + c A (Eq. 1-4); see shared/reward.py for normalisation."""
+
+    a: float = 250.0
+    b: float = 24.0
+    c: float = 50.0
+    pos_scale: PosFloat = 5.0  # Eq. 2's factor 5: metres → ~[-1.2, 1.2]
+    vel_scale: PosFloat = 5.0  # same normalisation for velocities (m/s → ~[-2, 2])
+    eps: PosFloat = 0.1  # added to |Δx|+|Δy| (normalised) in Eq. 4: 0.1 ≈ 2 cm L1 distance
+
+
+class TaskConfig(_Section):
+    """The task and its schedule, counted in control steps (Table II)."""
+
+    name: Literal["center", "arbitrary"] = "center"
+    control_hz: PosFloat = 10.0
+    train_steps: PosInt = 10_000
+    steps_per_setpoint: NonNegInt = 0  # 0: fixed setpoint at the centre
+    curriculum_steps: NonNegInt = 0  # radius reaches the plate at this step
+    lambda0: UnitFloat = 0.1  # curriculum minimum radius as a fraction of the plate
+    curriculum_radius_m: PosFloat = 0.18  # R: setpoints stay this far from the centre (walls minus puck)
+    eval_steps_per_setpoint: PosInt = 300
+    eval_skip_s: NonNegFloat = 0.0  # omitted from evaluation metrics at the start of each setpoint
+    eval_protocol: Literal["corners", "grid"] = "corners"
+    eval_grid_points: PosInt = 98
+
+
+class PuckConfig(_Section):
+    """Puck on the plate (sim)."""
+
+    mass_kg: PosFloat = 0.05
+    k_accel: Annotated[float, Meta(gt=0, le=1.0)] = 0.8  # a = k g sin(tilt); 5/7 rolling .. 1 sliding
+    mu_static: NonNegFloat = 0.035  # dead zone: tan(tilt) < mu_static → stays put (~2°)
+    mu_kinetic: NonNegFloat = 0.025
+    rolling_resistance: NonNegFloat = 0.004  # Crr (dimensionless)
+    restitution: UnitFloat = 0.5  # wall normal restitution
+    wall_friction: UnitFloat = 0.1  # tangential velocity loss at a wall impact
+
+
+class StrutConfig(_Section):
+    """HSA struts and servos (sim)."""
+
+    natural_hz: PosFloat = 12.0  # plate tilt mode
+    damping_ratio: Annotated[float, Meta(gt=0, le=2.0)] = 0.15  # lightly damped: fast commands ring
+    servo_rate_rad_s: PosFloat = 46 * 2 * math.pi / 60  # XM430 no-load at 12 V
+    servo_kp_per_s: PosFloat = 60.0  # servo position-loop bandwidth
+    tilt_gain: PosFloat = 0.88  # achieved/commanded tilt (no ball joints)
+    roll_pitch_coupling: float = 0.08  # pitch leaks into roll and back
+    yaw_per_tilt: float = 0.05  # rad of yaw per rad of tilt magnitude
+    tilt_offset_rad: tuple[float, float] = (0.003, -0.002)  # the plate is never quite level
+    wear: UnitFloat = 0.0  # 0 new → 1 worn (Table I: 136 → 124 mm, 12.3 → 13.8 mm/rad)
+
+
+class MeasurementConfig(_Section):
+    """Webcam-like measurement of the sim state (sim's env; perception does the real thing)."""
+
+    pos_noise_m: NonNegFloat = 0.001
+    tilt_noise_rad: NonNegFloat = 0.004
+    delay_s: NonNegFloat = 0.04
+    vel_filter_hz: PosFloat = 8.0  # low-pass on finite-difference velocity
+
+
+class SimConfig(_Section):
+    """The simulated rig (sim)."""
+
+    physics_hz: Annotated[float, Meta(ge=1000)] = 1000.0
+    seed: int = 0
+    randomise: bool = False  # perturb physical parameters by up to randomise_frac
+    randomise_frac: UnitFloat = 0.1
+    puck: PuckConfig = PuckConfig()
+    strut: StrutConfig = StrutConfig()
+    measurement: MeasurementConfig = MeasurementConfig()
+    start_xy_m: tuple[float, float] = (0.0, 0.0)
+    real_time_factor: NonNegFloat = 1.0  # sim serve: 1 = real time, 0 = as fast as possible
+
+
+class CameraConfig(_Section):
+    """Camera source and intrinsics (perception; the sim renders with the same model)."""
+
+    source: str = "zenoh"  # zenoh | opencv:INDEX | opencv:PATH
+    width: PosInt = 1280
+    height: PosInt = 720
+    fps: PosFloat = 60.0
+    exposure: float = -1.0  # opencv CAP_PROP_EXPOSURE; -1 leaves auto
+    fx: PosFloat = 900.0
+    fy: PosFloat = 900.0
+    cx: float = 640.0
+    cy: float = 360.0
+    calibration_file: str = ""  # OpenCV YAML/JSON with camera_matrix and dist_coeffs; empty: use fx..cy
+    height_above_base_m: PosFloat = 0.75  # sim: camera above the base plate, looking down
+    top_tag_id: NonNegInt = 0
+    base_tag_id: NonNegInt = 1
+    top_tag_size_m: PosFloat = 0.06  # black edge length
+    base_tag_size_m: PosFloat = 0.06
+
+
+class PerceptionConfig(_Section):
+    """Tag and puck detection (perception)."""
+
+    quad_decimate: PosFloat = 2.0
+    nthreads: PosInt = 1
+    puck_search_px: PosInt = 80  # search window half-size around the last puck
+    vel_filter_hz: PosFloat = 8.0
+
+
+class LearnerConfig(_Section):
+    """The agent (learner). Table II hyperparameters for NN-MPPI, MaxDiff and SAC."""
+
+    algo: Literal["mppi", "maxdiff", "sac", "pd"] = "maxdiff"
+    device: str = "cpu"  # cpu | cuda | cuda:N
+    seed: int = 0
+    lr: PosFloat = 3e-4
+    weight_decay: NonNegFloat = 1e-4
+    batch_size: PosInt = 128
+    updates_per_step: PosInt = 5
+    buffer_capacity: PosInt = 200_000
+    learning_starts: NonNegInt = 128
+    # NN-MPPI / MaxDiff
+    samples: PosInt = 4096
+    horizon: PosInt = 20
+    temperature: PosFloat = 0.1  # MPPI lambda
+    noise_std: PosFloat = 0.4
+    noise_beta: UnitFloat = 0.5  # AR(1): eta_t = beta eta_{t-1} + (1-beta) eps_t
+    model_hidden: tuple[int, ...] = (200, 200)
+    value_gamma: UnitFloat = 0.95  # bootstrap target of the value head
+    alpha: NonNegFloat = 0.1  # MaxDiff temperature (first half), decays after
+    explore_dims: tuple[int, ...] = (0, 1, 2, 3)  # state dims in MaxDiff's log det
+    # SAC
+    sac_hidden: tuple[int, ...] = (256, 256)
+    sac_reward_scale: PosFloat = 0.1
+    sac_tau: PosFloat = 0.005
+    sac_gamma: UnitFloat = 0.99
+    checkpoint_every_steps: PosInt = 1000
+
+
+class SupervisorConfig(_Section):
+    """Run lifecycle and watchdogs (supervisor)."""
+
+    liveness_grace_s: PosFloat = 0.2
+    fault_at_step: NonNegInt = 0  # 0: no scheduled fault
+    fault_kind: Literal["buckle", "break"] = "buckle"
+    watched: tuple[str, ...] = ("sim", "perception", "actuation", "learner")
+    runs_dir: str = "runs"
+    rpc_timeout_s: PosFloat = 2.0
+
+
+class Config(_Section):
+    """Everything a run needs; one TOML file with one table per section."""
+
+    preset: str = "center"
+    bus: BusConfig = BusConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    actuation: ActuationConfig = ActuationConfig()
+    reward: RewardConfig = RewardConfig()
+    task: TaskConfig = TaskConfig()
+    sim: SimConfig = SimConfig()
+    camera: CameraConfig = CameraConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    learner: LearnerConfig = LearnerConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
+
+
+PRESETS = ("center", "arbitrary", "cpu")
+
+
+def _merge(base: dict, over: dict, path: str = "") -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        here = f"{path}.{k}" if path else k
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v, here)
+        else:
+            out[k] = v
+    return out
+
+
+def _convert(data: dict, where: str) -> Config:
+    try:
+        return msgspec.convert(data, Config, strict=False)
+    except msgspec.ValidationError as e:
+        # msgspec says "... - at `$.sim.puck.mu_static`": turn $ into a TOML-ish key
+        msg = str(e).replace("`$.", "`").replace("`$`", "`(top level)`")
+        raise ConfigError(f"{where}: {msg}") from None
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def preset_dict(name: str) -> dict:
+    """The preset's TOML as a dict (presets may include others with ``base = "name"``)."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    text = resources.files("shared.presets").joinpath(f"{name}.toml").read_text()
+    data = tomllib.loads(text)
+    base = data.pop("base", None)
+    data["preset"] = name
+    return _merge(preset_dict(base), data) if base else data
+
+
+def _dotted(overrides: dict[str, Any]) -> dict:
+    out: dict = {}
+    for key, value in overrides.items():
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out
+
+
+def load_config(
+    preset: str = "center",
+    path: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> Config:
+    """Preset, then a TOML file, then dotted overrides; validated as a whole."""
+    data = _merge(msgspec.to_builtins(Config()), preset_dict(preset))
+    where = f"preset {preset!r}"
+    if path is not None:
+        user = _read_toml(Path(path))
+        if "preset" in user:
+            preset_name = user.pop("preset")
+            data = _merge(msgspec.to_builtins(Config()), preset_dict(preset_name))
+        data = _merge(data, user)
+        where = str(path)
+    if overrides:
+        data = _merge(data, _dotted(overrides))
+        where += " + overrides"
+    cfg = _convert(data, where)
+    _check(cfg, where)
+    return cfg
+
+
+def _check(cfg: Config, where: str) -> None:
+    """Cross-field checks msgspec constraints cannot express."""
+    servos = cfg.actuation.servos
+    if len(servos) != 6:
+        raise ConfigError(f"{where}: `actuation.servos` must list 6 servos, got {len(servos)}")
+    if len({s.id for s in servos}) != 6:
+        raise ConfigError(f"{where}: `actuation.servos` ids must be distinct")
+    if cfg.task.name == "arbitrary" and cfg.task.steps_per_setpoint == 0:
+        raise ConfigError(f"{where}: `task.steps_per_setpoint` must be > 0 for the arbitrary task")
+    if cfg.learner.algo == "maxdiff" and cfg.learner.horizon <= len(cfg.learner.explore_dims):
+        raise ConfigError(
+            f"{where}: `learner.horizon` ({cfg.learner.horizon}) must exceed the number of "
+            f"`learner.explore_dims` ({len(cfg.learner.explore_dims)}) for MaxDiff's covariance"
+        )
+    if any(d < 0 or d >= 9 for d in cfg.learner.explore_dims):
+        raise ConfigError(f"{where}: `learner.explore_dims` must index the 9-dim observation")
+    if cfg.reward.pos_scale * cfg.geometry.plate_side_m > 3:
+        raise ConfigError(f"{where}: `reward.pos_scale` normalises positions far beyond [-2, 2]")
+
+
+def replace(cfg: Config, **overrides: Any) -> Config:
+    """Dotted overrides on an existing config (``replace(cfg, **{"learner.samples": 64})``)."""
+    data = _merge(msgspec.to_builtins(cfg), _dotted(overrides))
+    out = _convert(data, "overrides")
+    _check(out, "overrides")
+    return out
+
+
+def to_toml(cfg: Config) -> str:
+    """The resolved config as TOML (written into every run directory)."""
+    return _toml_dump(msgspec.to_builtins(cfg))
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _toml_dump(data: dict, prefix: str = "") -> str:
+    lines: list[str] = []
+    tables: list[tuple[str, dict]] = []
+    arrays: list[tuple[str, list]] = []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, (list, tuple)) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    for k, v in tables:
+        name = f"{prefix}{k}"
+        lines.append(f"\n[{name}]")
+        lines.append(_toml_dump(v, name + ".").strip("\n"))
+    for k, items in arrays:
+        name = f"{prefix}{k}"
+        for item in items:
+            lines.append(f"\n[[{name}]]")
+            lines.append(_toml_dump(item, name + ".").strip("\n"))
+    return "\n".join(x for x in lines if x != "") + "\n"

@@ -1,0 +1,48 @@
+"""The paper's reward, Eq. 1-4: r = a·P + b·V + c·A.
+
+Normalisation (the paper: "position, distance and velocity terms are in metres
+and m/s, normalised to approximately [-2, 2]"): every distance is multiplied by
+``pos_scale`` (= 5, the factor written in Eq. 2) and every velocity by
+``vel_scale`` (= 5) before use, so with Δ̃ = 5·(setpoint − puck), ṽ = 5·v:
+
+    P = −(Δ̃x² + Δ̃y²)                                  (Eq. 2, exactly)
+    V = −d̃²·(ṽ·Δ̃)²   if ṽ·Δ̃ < 0 (moving away), else 0   (Eq. 3), d̃ = ‖Δ̃‖
+    A = −(Φ² + Θ²) / (|Δ̃x| + |Δ̃y| + ε)                 (Eq. 4)
+
+Δ points from the puck to the setpoint. ε (default 0.1 in normalised units,
+i.e. an L1 distance of 2 cm) keeps A finite at the setpoint. Φ, Θ are the
+agent's actions in [-1, 1]. Works elementwise on numpy arrays (batched) too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.config import RewardConfig
+
+
+def reward_terms(puck_xy, puck_vel, setpoint_xy, action, cfg: RewardConfig = RewardConfig()):
+    """(P, V, A) for arrays with a trailing dimension of 2."""
+    puck_xy = np.asarray(puck_xy, dtype=float)
+    d = cfg.pos_scale * (np.asarray(setpoint_xy, dtype=float) - puck_xy)
+    v = cfg.vel_scale * np.asarray(puck_vel, dtype=float)
+    a = np.asarray(action, dtype=float)
+    P = -(d[..., 0] ** 2 + d[..., 1] ** 2)
+    vd = v[..., 0] * d[..., 0] + v[..., 1] * d[..., 1]
+    dist2 = d[..., 0] ** 2 + d[..., 1] ** 2
+    V = np.where(vd < 0, -dist2 * vd**2, 0.0)
+    A = -(a[..., 0] ** 2 + a[..., 1] ** 2) / (np.abs(d[..., 0]) + np.abs(d[..., 1]) + cfg.eps)
+    return P, V, A
+
+
+def reward(puck_xy, puck_vel, setpoint_xy, action, cfg: RewardConfig = RewardConfig()):
+    """r = a·P + b·V + c·A (a float for single inputs, an array for batches)."""
+    P, V, A = reward_terms(puck_xy, puck_vel, setpoint_xy, action, cfg)
+    r = cfg.a * P + cfg.b * V + cfg.c * A
+    return float(r) if np.ndim(r) == 0 else r
+
+
+def reward_from_obs(obs, action, cfg: RewardConfig = RewardConfig()):
+    """Reward from the 9-dim observation [x, y, ẋ, ẏ, φ, θ, ψ, X, Y]."""
+    obs = np.asarray(obs, dtype=float)
+    return reward(obs[..., 0:2], obs[..., 2:4], obs[..., 7:9], action, cfg)

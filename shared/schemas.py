@@ -1,0 +1,157 @@
+"""Wire messages: every message on the bus is one of these versioned msgspec Structs.
+
+Each Struct is array-like (compact msgpack arrays) and tagged with its name and
+version, so a payload of the wrong type fails to decode instead of being
+misread. Every message carries ``seq`` (per-publisher counter) and ``stamp_ns``
+(publish time, wall clock or sim clock) as its first two fields. Nothing is
+pickled on the wire.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgspec
+
+
+class Msg(msgspec.Struct, array_like=True, tag=True, kw_only=True, omit_defaults=False):
+    """Base of every message: ``seq`` then ``stamp_ns``."""
+
+    seq: int = 0
+    stamp_ns: int = 0
+
+
+class State(Msg, tag="state.v1"):
+    """Estimated puck and plate state (perception → learner, supervisor, actuation)."""
+
+    capture_stamp_ns: int = 0  # when the camera frame behind this state was captured
+    puck_xy_m: tuple[float, float] = (0.0, 0.0)  # relative to the plate centre, plate frame
+    puck_vel_mps: tuple[float, float] = (0.0, 0.0)
+    plate_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # top plate relative to base
+    puck_valid: bool = False
+    plate_valid: bool = False
+
+    @property
+    def valid(self) -> bool:
+        return self.puck_valid and self.plate_valid
+
+
+class Command(Msg, tag="command.v1"):
+    """Roll/pitch command in [-1, 1]^2 (learner or teleop → actuation)."""
+
+    action: tuple[float, float] = (0.0, 0.0)  # [Phi, Theta], normalised roll and pitch
+    source: str = "learner"
+    state_seq: int = -1  # seq of the State the action was computed from (-1: none)
+    state_capture_ns: int = 0  # capture stamp of that state, for end-to-end latency
+
+
+class Setpoint(Msg, tag="setpoint.v1"):
+    """Where the puck should be (supervisor → learner)."""
+
+    xy_m: tuple[float, float] = (0.0, 0.0)
+    phase: Literal["train", "eval"] = "train"
+    index: int = 0  # setpoint number within the phase
+
+
+class Schedule(Msg, tag="schedule.v1"):
+    """The run's schedule position (supervisor → learner): what the learner should be doing now."""
+
+    run_id: str = ""
+    step: int = 0  # control steps since the run started
+    phase: Literal["idle", "train", "eval", "paused", "stopped"] = "idle"
+    learning: bool = True  # False during evaluation: no updates
+    alpha: float = 0.0  # MaxDiff temperature for this step (0 in evaluation)
+    curriculum_radius_m: float = 0.0
+
+
+class Fault(Msg, tag="fault.v1"):
+    """A fault to apply (supervisor/CLI → actuation for buckle, → sim for break and servo errors)."""
+
+    kind: Literal["buckle", "break", "servo_error", "clear"] = "buckle"
+    servo_ids: tuple[int, ...] = ()  # empty: the default three of six
+    error_bits: int = 0  # for servo_error: Dynamixel hardware-error bits (5 = overload)
+
+
+class ServoTelemetry(Msg, tag="servo_telemetry.v1"):
+    """Periodic sync-read of the six servos (actuation → supervisor)."""
+
+    ids: tuple[int, ...] = ()
+    position_ticks: tuple[int, ...] = ()
+    goal_ticks: tuple[int, ...] = ()
+    current_ma: tuple[float, ...] = ()
+    temperature_c: tuple[int, ...] = ()
+    hw_error: tuple[int, ...] = ()
+    torque_on: bool = False
+    holding_level: bool = False  # True when safety is holding the plate level
+
+
+class Frame(Msg, tag="frame.v1"):
+    """A grayscale camera frame (sim → perception)."""
+
+    capture_stamp_ns: int = 0
+    width: int = 0
+    height: int = 0
+    encoding: Literal["mono8"] = "mono8"
+    data: bytes = b""  # row-major uint8, width*height bytes
+
+
+class SimTruth(Msg, tag="sim_truth.v1"):
+    """Ground truth from the simulator, for tests and benchmarks only (sim → anyone)."""
+
+    sim_time_ns: int = 0
+    puck_xy_m: tuple[float, float] = (0.0, 0.0)
+    puck_vel_mps: tuple[float, float] = (0.0, 0.0)
+    plate_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_on: tuple[bool, ...] = ()
+
+
+class Clock(Msg, tag="clock.v1"):
+    """The simulator's clock, for services that follow sim time (like ROS's use_sim_time)."""
+
+    sim_time_ns: int = 0
+
+
+class LearnerStats(Msg, tag="learner_stats.v1"):
+    """Learner health and learning progress (learner → supervisor, CLI)."""
+
+    step: int = 0
+    mode: Literal["train", "eval", "hold"] = "train"
+    plan_ms_p50: float = 0.0
+    plan_ms_p99: float = 0.0
+    deadline_misses: int = 0
+    updates: int = 0
+    reward: float = 0.0
+    losses: dict[str, float] = {}
+
+
+class RunEvent(Msg, tag="run_event.v1"):
+    """Run lifecycle events (supervisor → recorders, CLI)."""
+
+    run_id: str = ""
+    kind: str = ""  # start, pause, resume, stop, eval_start, eval_end, fault, setpoint, service_lost, ...
+    step: int = 0
+    detail: str = ""
+
+
+class Alert(Msg, tag="alert.v1"):
+    """Something a human should know: hardware errors, safety holds, dropped services."""
+
+    source: str = ""
+    level: Literal["info", "warning", "error"] = "warning"
+    message: str = ""
+
+
+ALL_MESSAGES: tuple[type[Msg], ...] = (
+    State,
+    Command,
+    Setpoint,
+    Schedule,
+    Fault,
+    ServoTelemetry,
+    Frame,
+    SimTruth,
+    Clock,
+    LearnerStats,
+    RunEvent,
+    Alert,
+)
