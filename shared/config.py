@@ -113,6 +113,7 @@ class TaskConfig(_Section):
     eval_skip_s: NonNegFloat = 0.0  # omitted from evaluation metrics at the start of each setpoint
     eval_protocol: Literal["corners", "grid"] = "corners"
     eval_grid_points: PosInt = 98
+    eval_wall_margin_m: NonNegFloat = 0.005  # evaluation points keep this clear of the wall (beyond the puck radius)
 
 
 class PuckConfig(_Section):
@@ -229,6 +230,8 @@ class SupervisorConfig(_Section):
     liveness_grace_s: PosFloat = 0.2
     fault_at_step: NonNegInt = 0  # 0: no scheduled fault
     fault_kind: Literal["buckle", "break"] = "buckle"
+    alpha_hold_frac: UnitFloat = 0.5  # MaxDiff alpha stays at learner.alpha for this fraction of task.train_steps
+    alpha_decay: Literal["cosine", "linear", "none"] = "cosine"  # then falls to 0 at the last step this way
     watched: tuple[str, ...] = ("sim", "perception", "actuation", "learner")
     runs_dir: str = "runs"
     rpc_timeout_s: PosFloat = 2.0
