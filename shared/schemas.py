@@ -155,3 +155,33 @@ ALL_MESSAGES: tuple[type[Msg], ...] = (
     RunEvent,
     Alert,
 )
+
+
+def to_dict(msg: Msg) -> dict:
+    """A message as a JSON-ready dict with field names (the wire form is a compact array)."""
+    out = msgspec.to_builtins({f: getattr(msg, f) for f in msg.__struct_fields__})
+    if "data" in out and isinstance(getattr(msg, "data", None), bytes):
+        out["data"] = f"<{len(msg.data)} bytes>"
+    return out
+
+
+def from_dict(tp: type[Msg], fields: dict) -> Msg:
+    """Build and validate a message from named fields (JSON input of `softstewart pub`).
+
+    Raises ``ValueError`` naming the problem (unknown field, wrong type, bad value).
+    """
+    try:
+        msg = tp(**fields)
+        # the constructor does not check types; a msgpack round trip through the typed decoder does
+        return msgspec.msgpack.decode(msgspec.msgpack.encode(msg), type=tp)
+    except TypeError as e:
+        raise ValueError(str(e)) from None
+    except msgspec.ValidationError as e:
+        names = tp.__struct_fields__
+        text = str(e)
+        import re
+
+        m = re.search(r"\$\[(\d+)\]", text)
+        if m and 1 <= int(m.group(1)) <= len(names):  # element 0 of the wire array is the tag
+            text = text.replace(f"`{m.group(0)}`", f"`{names[int(m.group(1)) - 1]}`")
+        raise ValueError(text) from None

@@ -1,0 +1,62 @@
+"""The bus tools against a real router: pub → echo, hz, and bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from tests.procs import REPO
+
+
+def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_topics_lists_every_schema_with_fields():
+    out = cli("topics", "--json")
+    assert out.returncode == 0, out.stderr
+    table = json.loads(out.stdout)
+    assert {"state", "command", "setpoint", "schedule", "fault", "telemetry", "frame"} <= set(table)
+    assert "puck_xy_m" in table["state"]["fields"]
+    assert all("seq" in t["fields"] and "stamp_ns" in t["fields"] for t in table.values())
+
+
+def test_pub_echo_and_hz_round_trip(router, procs):
+    echo = procs.start("echo", "command", "--count", "3", "--timeout", "20", "--connect", router, name="echo")
+    import time
+
+    time.sleep(1.5)
+    pub = cli("pub", "command", '{"action": [0.25, -0.5]}', "--rate", "20", "--count", "40", "--connect", router)
+    assert pub.returncode == 0, pub.stderr
+    assert echo.wait(20) == 0, echo.output()
+    lines = [json.loads(x) for x in echo.output().splitlines() if x.startswith("{")]
+    assert len(lines) == 3
+    assert lines[0]["action"] == [0.25, -0.5] and lines[0]["seq"] >= 1 and lines[0]["stamp_ns"] > 0
+
+    hz = procs.start("hz", "command", "--seconds", "3", "--json", "--connect", router, name="hz")
+    time.sleep(1.0)
+    pub = cli("pub", "command", '{"action": [0.1, 0.1]}', "--rate", "20", "--count", "60", "--connect", router)
+    assert pub.returncode == 0, pub.stderr
+    assert hz.wait(20) == 0, hz.output()
+    res = json.loads([x for x in hz.output().splitlines() if x.startswith("{")][-1])
+    assert res["topic"] == "command" and res["count"] >= 20
+    assert 12 < res["hz"] < 28
+
+
+def test_pub_rejects_a_message_that_does_not_fit_the_schema(router):
+    out = cli("pub", "command", '{"action": "left"}', "--connect", router)
+    assert out.returncode == 2
+    assert "action" in out.stderr and "Traceback" not in out.stderr
+    out = cli("pub", "nosuchtopic", "{}", "--connect", router)
+    assert out.returncode == 2 and "unknown topic" in out.stderr
+
+
+def test_tools_fail_fast_without_a_router():
+    from tests.procs import free_port
+
+    out = cli("hz", "state", "--seconds", "1", "--connect", f"tcp/127.0.0.1:{free_port()}", timeout=20)
+    assert out.returncode == 2
+    assert "cannot reach a zenoh router" in out.stderr and "Traceback" not in out.stderr
