@@ -1,0 +1,54 @@
+"""The paper's reward (Eq. 1-4) against values computed by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.config import RewardConfig
+from shared.reward import reward, reward_from_obs, reward_terms
+
+CFG = RewardConfig()  # a=250, b=24, c=50, scales 5, eps 0.1
+
+
+def test_at_the_setpoint_at_rest_with_no_action_the_reward_is_zero():
+    assert reward((0.05, -0.02), (0, 0), (0.05, -0.02), (0, 0)) == 0.0
+
+
+def test_position_term_by_hand():
+    # Δ = (0 − 0.04, 0 − 0.03) m → 5Δ = (−0.2, −0.15); P = −(0.04 + 0.0225) = −0.0625
+    P, V, A = reward_terms((0.04, 0.03), (0, 0), (0, 0), (0, 0))
+    assert P == pytest.approx(-0.0625)
+    assert reward((0.04, 0.03), (0, 0), (0, 0), (0, 0)) == pytest.approx(250 * -0.0625)
+
+
+def test_velocity_term_penalises_moving_away_only():
+    # puck at x = 0.04, setpoint 0: Δ̃ = (−0.2, 0); moving +x at 0.1 m/s → ṽ = (0.5, 0); ṽ·Δ̃ = −0.1 (away)
+    _, V_away, _ = reward_terms((0.04, 0), (0.1, 0), (0, 0), (0, 0))
+    assert V_away == pytest.approx(-(0.2**2) * 0.1**2)  # −d̃²(ṽ·Δ̃)² = −0.04·0.01
+    _, V_toward, _ = reward_terms((0.04, 0), (-0.1, 0), (0, 0), (0, 0))
+    assert V_toward == 0.0
+
+
+def test_action_term_by_hand_with_epsilon():
+    # Δ̃ = (−0.2, −0.15): |Δ̃x| + |Δ̃y| + ε = 0.45; A = −(0.25 + 0.04)/0.45
+    _, _, A = reward_terms((0.04, 0.03), (0, 0), (0, 0), (0.5, -0.2))
+    assert A == pytest.approx(-0.29 / 0.45)
+    # at the setpoint only ε is left: finite, and larger actions cost more
+    _, _, A0 = reward_terms((0, 0), (0, 0), (0, 0), (0.5, 0))
+    assert A0 == pytest.approx(-0.25 / CFG.eps)
+
+
+def test_full_reward_by_hand():
+    r = reward((0.04, 0.0), (0.1, 0.0), (0.0, 0.0), (0.3, 0.4))
+    P, V, A = -0.04, -(0.04 * 0.01), -(0.09 + 0.16) / (0.2 + 0.1)
+    assert r == pytest.approx(250 * P + 24 * V + 50 * A)
+
+
+def test_batched_and_from_observation():
+    obs = np.array([[0.04, 0, 0.1, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0.1, 0, 0, 0, 0]])
+    act = np.array([[0.3, 0.4], [0, 0]])
+    r = reward_from_obs(obs, act)
+    assert r.shape == (2,)
+    assert r[0] == pytest.approx(reward((0.04, 0), (0.1, 0), (0, 0), (0.3, 0.4)))
+    assert r[1] == 0.0
