@@ -55,7 +55,9 @@ class Curriculum:
         self.steps_per_setpoint = int(steps_per_setpoint)
         self.seed = int(seed)
         # curriculum_steps = 0 means no ramp: the full radius from the start
-        self.gamma_per_step = (1.0 - self.lambda0) / self.curriculum_steps if self.curriculum_steps > 0 else math.inf
+        self.gamma_per_step = (
+            (1.0 - self.lambda0) / self.curriculum_steps if self.curriculum_steps > 0 else math.inf
+        )
 
     @classmethod
     def from_config(cls, cfg: Config, seed: int | None = None) -> Curriculum:

@@ -24,7 +24,9 @@ from .curriculum import Curriculum
 CENTRE = (0.0, 0.0)
 
 
-def alpha_at(step: int, alpha0: float, train_steps: int, hold_frac: float = 0.5, decay: str = "cosine") -> float:
+def alpha_at(
+    step: int, alpha0: float, train_steps: int, hold_frac: float = 0.5, decay: str = "cosine"
+) -> float:
     """MaxDiff temperature at a training step."""
     if step < 0:
         raise ValueError("alpha schedule: step must be >= 0")

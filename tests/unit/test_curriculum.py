@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from shared.config import load_config, replace
 from services.supervisor.curriculum import Curriculum, usable_apothem_m
+from shared.config import load_config, replace
 
 
 def _arbitrary():

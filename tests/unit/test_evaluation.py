@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from shared.config import load_config, replace
 from services.supervisor import evaluation as ev
+from shared.config import load_config, replace
 
 
 @pytest.fixture(scope="module")

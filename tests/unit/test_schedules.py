@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from shared.config import load_config, replace
 from services.supervisor.schedules import RunSchedule, alpha_at
+from shared.config import load_config, replace
 
 
 @pytest.mark.parametrize("decay", ["cosine", "linear"])
@@ -32,7 +32,9 @@ def test_no_decay_and_bad_input():
 
 
 def test_run_schedule_centre_has_fixed_setpoint_and_scheduled_fault():
-    cfg = replace(load_config("center"), **{"supervisor.fault_at_step": 5000, "supervisor.fault_kind": "break"})
+    cfg = replace(
+        load_config("center"), **{"supervisor.fault_at_step": 5000, "supervisor.fault_kind": "break"}
+    )
     sch = RunSchedule(cfg)
     assert sch.at(0).new_setpoint and sch.at(0).setpoint_xy_m == (0.0, 0.0)
     assert not sch.at(900).new_setpoint
