@@ -133,6 +133,17 @@ class RunEvent(Msg, tag="run_event.v1"):
     detail: str = ""
 
 
+class Release(Msg, tag="release.v1"):
+    """Put the puck down at rest at ``xy_m`` (supervisor → sim; evaluation releases).
+
+    Only a simulator can honour this; on the lab rig the supervisor asks the
+    operator with an Alert instead.
+    """
+
+    run_id: str = ""
+    xy_m: tuple[float, float] = (0.0, 0.0)  # plate frame, relative to the plate centre
+
+
 class Alert(Msg, tag="alert.v1"):
     """Something a human should know: hardware errors, safety holds, dropped services."""
 
@@ -153,6 +164,7 @@ ALL_MESSAGES: tuple[type[Msg], ...] = (
     Clock,
     LearnerStats,
     RunEvent,
+    Release,
     Alert,
 )
 

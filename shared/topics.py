@@ -40,6 +40,7 @@ TOPICS: dict[str, Topic] = {
         Topic("clock", "sim/clock", s.Clock, "simulator clock"),
         Topic("learner_stats", "learner/stats", s.LearnerStats, "plan latency, deadline misses, losses"),
         Topic("run_event", "supervisor/event", s.RunEvent, "run lifecycle events"),
+        Topic("release", "supervisor/release", s.Release, "evaluation: put the puck down at rest here (sim only)"),
         Topic("alert", "alert", s.Alert, "alerts from any service"),
     )
 }
