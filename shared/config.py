@@ -222,6 +222,8 @@ class LearnerConfig(_Section):
     sac_tau: PosFloat = 0.005
     sac_gamma: UnitFloat = 0.99
     checkpoint_every_steps: PosInt = 1000
+    threads: NonNegInt = 0  # torch intra-op threads; 0 leaves torch's default (one per core)
+    sac_updates_per_step: PosInt = 1  # SAC gradient steps per environment step
 
 
 class SupervisorConfig(_Section):

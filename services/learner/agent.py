@@ -38,7 +38,7 @@ class Agent(abc.ABC):
     def act(self, obs: np.ndarray, *, explore: bool = True, alpha: float | None = None) -> np.ndarray:
         """Action (2,) in [-1, 1] for observation (9,). ``alpha`` overrides MaxDiff's temperature."""
 
-    def observe(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray) -> None:
+    def observe(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray) -> None:  # noqa: B027
         """Store one transition (no-op for agents that do not learn)."""
 
     def update(self) -> dict[str, float]:
@@ -48,7 +48,7 @@ class Agent(abc.ABC):
     def state_dict(self) -> dict[str, Any]:
         return {}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:  # noqa: B027
         pass
 
     def save(self, path: str | Path) -> None:

@@ -1,0 +1,34 @@
+"""``make_agent(cfg)``: the one place that maps ``cfg.learner.algo`` to an Agent.
+
+Heavy modules are imported per algorithm, so asking for the PD baseline never
+imports the planner and vice versa.
+"""
+
+from __future__ import annotations
+
+from services.learner.agent import Agent
+from shared.config import Config
+
+ALGOS = ("mppi", "maxdiff", "sac", "pd")
+
+
+def make_agent(cfg: Config) -> Agent:
+    """A fresh, seeded agent for ``cfg.learner.algo`` on ``cfg.learner.device``.
+
+    The replay buffer of the learning agents holds at least ``cfg.task.train_steps``
+    transitions: single-shot runs never evict their own experience.
+    """
+    algo = cfg.learner.algo
+    if algo in ("mppi", "maxdiff"):
+        from services.learner.mbrl import ModelBasedAgent
+
+        return ModelBasedAgent(cfg.learner, entropy=algo == "maxdiff", min_capacity=cfg.task.train_steps)
+    if algo == "sac":
+        from services.learner.sac import SACAgent
+
+        return SACAgent(cfg.learner, min_capacity=cfg.task.train_steps)
+    if algo == "pd":
+        from services.learner.pd import PDController
+
+        return PDController(cfg)
+    raise ValueError(f"unknown learner.algo {algo!r}; choose one of {', '.join(ALGOS)}")

@@ -1,0 +1,171 @@
+"""The model-based agent: NN-MPPI, or MaxDiff with the entropy bonus.
+
+Combines the learned model (``model.py``), the single-shot replay buffer
+(``replay.py``) and the planner (``mppi.py`` / ``maxdiff.py``) behind the
+``Agent`` interface. Per control step:
+
+* ``act(obs, explore, alpha)`` plans through a snapshot of the model's weights
+  (``PlanNet``, rebuilt only after an update or a setpoint change), so a
+  trainer thread may call ``update()`` while a plan runs;
+* ``observe`` stores the transition (and fills the previous one's next action);
+* ``update`` runs ``updates_per_step`` Adam steps once the buffer holds a batch.
+
+Bad input: an observation, action or reward with a NaN/inf raises
+``ValueError`` naming the dims; nothing is stored or planned from it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.learner.agent import ACT_DIM, OBS_DIM, Agent
+from services.learner.maxdiff import MaxDiff
+from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet
+from services.learner.mppi import MPPI
+from services.learner.replay import ReplayBuffer, check_finite
+from shared.config import LearnerConfig
+
+
+def resolve_device(name: str) -> torch.device:
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"learner.device is {name!r} but CUDA is not available on this machine")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"learner.device must be cpu or cuda[:N], got {name!r}")
+    return dev
+
+
+def as_obs(obs: Any) -> np.ndarray:
+    """The observation as float64 (9,), or a ValueError naming what is wrong."""
+    o = np.asarray(obs, dtype=np.float64)
+    if o.shape != (OBS_DIM,):
+        raise ValueError(f"observation must have shape ({OBS_DIM},), got {o.shape}")
+    check_finite("observation", o)
+    return o
+
+
+class ModelBasedAgent(Agent):
+    """NN-MPPI (``entropy=False``, name "mppi") or MaxDiff (``entropy=True``, name "maxdiff")."""
+
+    def __init__(self, cfg: LearnerConfig, *, entropy: bool, min_capacity: int = 0):
+        self.cfg = cfg
+        self.name = "maxdiff" if entropy else "mppi"
+        self.entropy = entropy
+        self.device = resolve_device(cfg.device)
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self.model = DynamicsModel(cfg.model_hidden).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # single-shot: nothing is ever evicted during a run of the configured length
+        self.buffer = ReplayBuffer(
+            OBS_DIM, ACT_DIM, max(cfg.buffer_capacity, min_capacity), PRED_DIMS, seed=cfg.seed + 1
+        )
+        common = dict(
+            nx=OBS_DIM,
+            nu=ACT_DIM,
+            horizon=cfg.horizon,
+            samples=cfg.samples,
+            temperature=cfg.temperature,
+            noise_std=cfg.noise_std,
+            noise_beta=cfg.noise_beta,
+            rollout=self._rollout,
+            device=self.device,
+            seed=cfg.seed + 2,
+        )
+        if entropy:
+            self.planner: MPPI = MaxDiff(explore_dims=cfg.explore_dims, alpha=cfg.alpha, **common)
+        else:
+            self.planner = MPPI(**common)
+        self._lock = threading.Lock()
+        self._model_version = 0
+        self._plan_key: tuple | None = None
+        self._plan: PlanNet | None = None
+        self.updates_done = 0  # gradient steps
+        self.steps_observed = 0
+        self.last_plan_ms = 0.0
+
+    # -- planning -----------------------------------------------------------------------------
+    def _rollout(self, x0, u, state_dims):
+        assert self._plan is not None
+        return self._plan.rollout(x0, u, state_dims)
+
+    def _plan_net(self, obs: np.ndarray) -> None:
+        sp = (float(obs[7]), float(obs[8]))
+        key = (self._model_version, sp)
+        if key != self._plan_key:
+            with self._lock:
+                self._plan = PlanNet.from_model(self.model, torch.tensor(sp), self.device)
+            self._plan_key = key
+
+    def act(self, obs: np.ndarray, *, explore: bool = True, alpha: float | None = None) -> np.ndarray:
+        o = as_obs(obs)
+        if alpha is not None and not (np.isfinite(alpha) and alpha >= 0):
+            raise ValueError(f"alpha must be finite and >= 0, got {alpha}")
+        t0 = time.perf_counter()
+        self._plan_net(o)
+        a_eff = (self.cfg.alpha if alpha is None else float(alpha)) if (self.entropy and explore) else 0.0
+        u0 = self.planner.command(torch.as_tensor(o, dtype=torch.float32), alpha=a_eff)
+        a = u0.cpu().numpy().astype(np.float64)  # also waits for a CUDA plan to finish
+        self.last_plan_ms = (time.perf_counter() - t0) * 1e3
+        return a
+
+    # -- learning -----------------------------------------------------------------------------
+    def observe(self, obs, action, reward, next_obs) -> None:
+        self.buffer.add(obs, action, reward, next_obs)
+        self.steps_observed += 1
+
+    def ready(self) -> bool:
+        return len(self.buffer) >= max(self.cfg.batch_size, self.cfg.learning_starts)
+
+    def update(self) -> dict[str, float]:
+        if not self.ready():
+            return {}
+        norm = self.buffer.normaliser()
+        sums: dict[str, float] = {}
+        with self._lock:
+            self.model.set_normaliser(**norm)
+        for _ in range(self.cfg.updates_per_step):
+            batch = self.buffer.sample(self.cfg.batch_size, self.device)
+            loss, parts = self.model.loss(batch, self.cfg.value_gamma)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            with self._lock:
+                self.opt.step()
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v
+            self.updates_done += 1
+        with self._lock:
+            self._model_version += 1
+        n = self.cfg.updates_per_step
+        return {k: v / n for k, v in sums.items()}
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        with self._lock:
+            return {
+                "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
+                "opt": self.opt.state_dict(),
+                "buffer": self.buffer.state_dict(),
+                "planner": self.planner.state_dict(),
+                "updates_done": self.updates_done,
+                "steps_observed": self.steps_observed,
+                "model_version": self._model_version,
+            }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        with self._lock:
+            self.model.load_state_dict(state["model"])
+            self.opt.load_state_dict(state["opt"])
+            self.buffer.load_state_dict(state["buffer"])
+            self.planner.load_state_dict(state["planner"])
+            self.updates_done = state["updates_done"]
+            self.steps_observed = state["steps_observed"]
+            self._model_version = state["model_version"] + 1
+            self._plan_key = None

@@ -1,0 +1,239 @@
+"""The learned dynamics model with its value head, and the fast batched rollout MPPI plans through.
+
+Two MLPs on [s, a] (s the 9-dim observation, a the 2-dim action):
+
+* dynamics: hidden ``cfg.model_hidden`` ReLU → Δs for the *predicted* dims
+  (0..6: puck position, velocity, plate angles); the setpoint dims 7, 8 are
+  carried unchanged, they are constant within a rollout. A Gaussian with one
+  learned, state-independent log-std per predicted dim.
+* value: hidden ``cfg.model_hidden`` ReLU → a scalar SARSA value
+  Q(s, a), trained on r + γ·Q(s', a') (γ = ``cfg.value_gamma``, single-shot: no done).
+
+Loss = 0.5·value MSE + Gaussian NLL of the next state, both in normalised
+units: inputs are standardised with the replay buffer's running mean/std
+(m, m/s and rad differ by orders of magnitude), Δs is predicted standardised,
+and the value is measured in units of the reward's running std.
+
+``PlanNet.from_model`` folds all of that normalisation into plain weight
+matrices once per plan, so the rollout is nothing but GEMMs, in-place ReLUs
+and one add per step, on preallocated buffers (see ``PlanNet.rollout``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+OBS_DIM = 9
+ACT_DIM = 2
+PRED_DIMS = 7  # dims 0..6 are predicted; 7, 8 (setpoint) are carried
+
+
+def mlp(n_in: int, hidden: Sequence[int], n_out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    last = n_in
+    for h in hidden:
+        layers += [nn.Linear(last, h), nn.ReLU()]
+        last = h
+    layers.append(nn.Linear(last, n_out))
+    return nn.Sequential(*layers)
+
+
+class DynamicsModel(nn.Module):
+    """Δs model + SARSA value head, with normalisation statistics as buffers.
+
+    Shapes: ``s`` [B, 9], ``a`` [B, 2]. ``forward`` returns the standardised
+    Δs mean [B, 7] and the value in reward-std units [B].
+    """
+
+    def __init__(self, hidden: Sequence[int] = (200, 200)):
+        super().__init__()
+        self.hidden = tuple(int(h) for h in hidden)
+        n_in = OBS_DIM + ACT_DIM
+        self.dyn = mlp(n_in, self.hidden, PRED_DIMS)
+        self.val = mlp(n_in, self.hidden, 1)
+        self.log_std = nn.Parameter(torch.zeros(PRED_DIMS))
+        self.register_buffer("s_mean", torch.zeros(OBS_DIM))
+        self.register_buffer("s_std", torch.ones(OBS_DIM))
+        self.register_buffer("d_mean", torch.zeros(PRED_DIMS))
+        self.register_buffer("d_std", torch.ones(PRED_DIMS))
+        self.register_buffer("r_std", torch.ones(()))
+
+    def set_normaliser(self, s_mean, s_std, d_mean, d_std, r_std) -> None:
+        with torch.no_grad():
+            self.s_mean.copy_(torch.as_tensor(s_mean, dtype=torch.float32))
+            self.s_std.copy_(torch.as_tensor(s_std, dtype=torch.float32))
+            self.d_mean.copy_(torch.as_tensor(d_mean, dtype=torch.float32))
+            self.d_std.copy_(torch.as_tensor(d_std, dtype=torch.float32))
+            self.r_std.copy_(torch.as_tensor(r_std, dtype=torch.float32))
+
+    def _inp(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return torch.cat([(s - self.s_mean) / self.s_std, a], dim=-1)
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self._inp(s, a)
+        return self.dyn(x), self.val(x).squeeze(-1)
+
+    def value_n(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) in reward-std units [B]."""
+        return self.val(self._inp(s, a)).squeeze(-1)
+
+    def predict_next(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Mean next observation [B, 9] in physical units (setpoint carried)."""
+        d_n, _ = self.forward(s, a)
+        nxt = s.clone()
+        nxt[..., :PRED_DIMS] = s[..., :PRED_DIMS] + self.d_mean + self.d_std * d_n
+        return nxt
+
+    def value(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) in reward units [B]."""
+        return self.r_std * self.value_n(s, a)
+
+    def loss(self, batch: dict[str, torch.Tensor], gamma: float) -> tuple[torch.Tensor, dict[str, float]]:
+        """0.5·value MSE + Gaussian NLL on one batch (keys of ``ReplayBuffer.sample``)."""
+        s, a, r, s2 = batch["obs"], batch["act"], batch["rew"], batch["next_obs"]
+        d_n, q_n = self.forward(s, a)
+        target_d = (s2[:, :PRED_DIMS] - s[:, :PRED_DIMS] - self.d_mean) / self.d_std
+        inv_var = torch.exp(-2.0 * self.log_std)
+        nll = (0.5 * (d_n - target_d) ** 2 * inv_var + self.log_std).sum(-1).mean()
+        nll = nll + 0.5 * PRED_DIMS * math.log(2 * math.pi)
+        with torch.no_grad():
+            # SARSA bootstrap with the next action actually taken; rows whose next
+            # action is unknown (a gap in the chain) fall back to the reward alone
+            # and are masked out of the value loss.
+            q_next = self.value_n(s2, batch["next_act"])
+            target_q = r / self.r_std + gamma * q_next * batch["has_next"]
+        mask = batch["has_next"]
+        n_valid = mask.sum().clamp_min(1.0)
+        mse = (((q_n - target_q) ** 2) * mask).sum() / n_valid
+        total = 0.5 * mse + nll
+        return total, {"model_nll": float(nll.detach()), "value_mse": float(mse.detach())}
+
+
+class PlanNet:
+    """The model's weights, normalisation folded in, laid out for the planner's rollout.
+
+    Built from a ``DynamicsModel`` and the current setpoint (constant over a
+    plan, so its first-layer contribution is folded into the bias). The
+    weights are copies: a trainer thread may update the model while a plan runs.
+    """
+
+    def __init__(self, tensors: dict[str, torch.Tensor], n_hidden_layers: int):
+        self.t = tensors
+        self.n_hidden_layers = n_hidden_layers
+        self._bufs: dict[tuple, dict[str, torch.Tensor]] = {}
+
+    @classmethod
+    @torch.no_grad()
+    def from_model(cls, model: DynamicsModel, setpoint: torch.Tensor, device: torch.device) -> PlanNet:
+        inv = 1.0 / model.s_std
+        dyn = [m for m in model.dyn if isinstance(m, nn.Linear)]
+        val = [m for m in model.val if isinstance(m, nn.Linear)]
+        t: dict[str, torch.Tensor] = {}
+        # layer 1 of both nets in one GEMM: columns [dyn | val], rows [s(7) | u(2)]
+        w1 = torch.cat([dyn[0].weight, val[0].weight], 0)  # [2h, 11]
+        b1 = torch.cat([dyn[0].bias, val[0].bias], 0)
+        w_obs = w1[:, :OBS_DIM] * inv  # x_n = (x - mean)/std folded into W, b
+        b1 = b1 - w_obs @ model.s_mean + w_obs[:, PRED_DIMS:OBS_DIM] @ setpoint.to(w1)
+        w_in = torch.cat([w_obs[:, :PRED_DIMS], w1[:, OBS_DIM:]], 1)  # [2h, 9]: s(7), u(2)
+        t["w1"] = w_in.t().contiguous()  # [9, 2h]
+        t["b1"] = b1.contiguous()
+        for i in range(1, len(dyn) - 1):
+            t[f"wd{i}"] = dyn[i].weight.t().contiguous()
+            t[f"bd{i}"] = dyn[i].bias.contiguous()
+            t[f"wv{i}"] = val[i].weight.t().contiguous()
+            t[f"bv{i}"] = val[i].bias.contiguous()
+        # outputs: Δs = d_mean + d_std·out (physical units), Q = r_std·out (reward units).
+        # Kept as [n_out, h] and used transposed: thin GEMMs are ~2.5× faster that way.
+        t["wd_out"] = (dyn[-1].weight * model.d_std[:, None]).contiguous()
+        t["bd_out"] = (dyn[-1].bias * model.d_std + model.d_mean).contiguous()
+        t["wv_out"] = (val[-1].weight[0] * model.r_std).contiguous()
+        t["bv_out"] = (val[-1].bias[0] * model.r_std).reshape(())
+        t = {k: v.detach().to(device=device, dtype=torch.float32) for k, v in t.items()}
+        return cls(t, len(dyn) - 1)
+
+    @property
+    def hidden(self) -> int:
+        return self.t["b1"].shape[0] // 2
+
+    def flops_per_row_step(self, with_dynamics: bool = True) -> int:
+        """Multiply-adds × 2 of one sample through one step (both nets), the bench's FLOP count."""
+        h = self.hidden
+        n_in = self.t["w1"].shape[0]
+        f = 2 * n_in * 2 * h  # layer 1, both nets
+        f += 2 * (self.n_hidden_layers - 1) * 2 * h * h  # hidden layers, both nets
+        f += 2 * h * 1  # value out
+        if with_dynamics:
+            f += 2 * h * PRED_DIMS
+        return f
+
+    def _buffers(self, k: int, horizon: int, n_state: int, device) -> dict[str, torch.Tensor]:
+        key = (k, horizon, n_state, str(device))
+        b = self._bufs.get(key)
+        if b is None:
+            h = self.hidden
+            b = {
+                "x": torch.empty(k, PRED_DIMS + ACT_DIM, device=device),
+                "h1": torch.empty(k, 2 * h, device=device),
+                "hd": torch.empty(k, h, device=device),
+                "hv": torch.empty(k, h, device=device),
+                "hd2": torch.empty(k, h, device=device),
+                "hv2": torch.empty(k, h, device=device),
+                "d": torch.empty(k, PRED_DIMS, device=device),
+                "q": torch.empty(k, device=device),
+                "score": torch.empty(k, device=device),
+            }
+            self._bufs = {key: b}  # one size at a time: keep memory flat
+        return b
+
+    @torch.inference_mode()
+    def rollout(
+        self,
+        x0: torch.Tensor,
+        u: torch.Tensor,
+        state_dims: Sequence[int] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Score K action sequences from one start state.
+
+        x0: [9] start observation (physical units). u: [K, H, 2] actions.
+        Returns (score [K] = Σ_t Q(s_t, u_t), states [K, H, len(state_dims)]
+        holding s_1..s_H on those dims, or None when ``state_dims`` is None).
+        The dynamics step after the last value is skipped when no states are wanted.
+        """
+        k, horizon, _ = u.shape
+        t = self.t
+        h = self.hidden
+        dev = u.device
+        b = self._buffers(k, horizon, 0 if state_dims is None else len(state_dims), dev)
+        x, h1, score, d, q = b["x"], b["h1"], b["score"], b["d"], b["q"]
+        s = x[:, :PRED_DIMS]
+        s.copy_(x0[:PRED_DIMS].to(dev).expand(k, PRED_DIMS))
+        score.zero_()
+        states = None
+        if state_dims is not None:
+            dims = torch.as_tensor(list(state_dims), device=dev, dtype=torch.long)
+            states = torch.empty(k, horizon, len(state_dims), device=dev)
+        w_dout_t = t["wd_out"].t()
+        for step in range(horizon):
+            x[:, PRED_DIMS:].copy_(u[:, step])
+            torch.addmm(t["b1"], x, t["w1"], out=h1)
+            h1.relu_()
+            hd, hv = h1[:, :h], h1[:, h:]
+            for i in range(1, self.n_hidden_layers):
+                od, ov = (b["hd"], b["hv"]) if i % 2 == 1 else (b["hd2"], b["hv2"])
+                torch.addmm(t[f"bd{i}"], hd, t[f"wd{i}"], out=od)
+                torch.addmm(t[f"bv{i}"], hv, t[f"wv{i}"], out=ov)
+                hd, hv = od.relu_(), ov.relu_()
+            torch.mv(hv, t["wv_out"], out=q)
+            score.add_(q)
+            if step == horizon - 1 and states is None:
+                break
+            torch.addmm(t["bd_out"], hd, w_dout_t, out=d)
+            s.add_(d)
+            if states is not None:
+                states[:, step] = s.index_select(1, dims)
+        score.add_(t["bv_out"] * horizon)
+        return score.clone(), states

@@ -1,0 +1,124 @@
+"""The agents behind the Agent interface: acting, learning, bad input, checkpoints."""
+
+import numpy as np
+import pytest
+
+from services.learner.factory import make_agent
+from shared.config import load_config, replace
+
+
+def cfg_for(algo, **over):
+    base = {
+        "learner.algo": algo,
+        "learner.samples": 64,
+        "learner.horizon": 8,
+        "learner.batch_size": 16,
+        "learner.learning_starts": 16,
+        "learner.updates_per_step": 2,
+        "learner.model_hidden": [32, 32],
+        "learner.sac_hidden": [32, 32],
+        "learner.buffer_capacity": 500,
+        "task.train_steps": 100,
+    }
+    base.update(over)
+    return replace(load_config("center"), **base)
+
+
+def toy_step(obs, a):
+    nxt = obs.copy()
+    nxt[2:4] = 0.9 * obs[2:4] + 0.05 * a
+    nxt[0:2] = obs[0:2] + 0.1 * nxt[2:4]
+    nxt[4:6] = 0.1 * a
+    r = -250 * 25 * float(((nxt[:2] - nxt[7:9]) ** 2).sum())
+    return nxt, r
+
+
+def run(agent, obs, steps, learn=True):
+    for _ in range(steps):
+        a = agent.act(obs, explore=True)
+        nxt, r = toy_step(obs, a)
+        agent.observe(obs, a, r, nxt)
+        if learn:
+            agent.update()
+        obs = nxt
+    return obs
+
+
+START = np.array([0.05, -0.04, 0, 0, 0, 0, 0, 0, 0], dtype=float)
+
+
+@pytest.mark.parametrize("algo", ["mppi", "maxdiff", "sac"])
+def test_acts_in_bounds_learns_and_checkpoint_round_trips(algo, tmp_path):
+    agent = make_agent(cfg_for(algo))
+    assert agent.name == algo
+    obs = run(agent, START.copy(), 24)
+    losses = agent.update()
+    assert losses and all(np.isfinite(v) for v in losses.values())
+    path = tmp_path / "ckpt.pt"
+    agent.save(path)
+    fresh = make_agent(cfg_for(algo))
+    fresh.load(path)
+    np.testing.assert_array_equal(
+        fresh.buffer.obs[: len(agent.buffer)], agent.buffer.obs[: len(agent.buffer)]
+    )
+    assert len(fresh.buffer) == len(agent.buffer)
+    for _ in range(3):  # identical actions and identical learning after the reload
+        a1, a2 = agent.act(obs), fresh.act(obs)
+        np.testing.assert_array_equal(a1, a2)
+        assert np.all(np.abs(a1) <= 1.0)
+        nxt, r = toy_step(obs, a1)
+        agent.observe(obs, a1, r, nxt)
+        fresh.observe(obs, a2, r, nxt)
+        assert agent.update() == fresh.update()
+        obs = nxt
+    e1, e2 = agent.act(obs, explore=False), fresh.act(obs, explore=False)
+    np.testing.assert_array_equal(e1, e2)
+    assert agent.last_plan_ms > 0
+
+
+def test_same_seed_same_actions_different_seed_differs():
+    a = [make_agent(cfg_for("maxdiff")).act(START) for _ in range(2)]
+    b = make_agent(cfg_for("maxdiff", **{"learner.seed": 7})).act(START)
+    np.testing.assert_array_equal(a[0], a[1])
+    assert not np.array_equal(a[0], b)
+
+
+@pytest.mark.parametrize("algo", ["mppi", "sac"])
+def test_nan_observation_is_refused_and_nothing_is_stored(algo):
+    agent = make_agent(cfg_for(algo))
+    bad = START.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match=r"dims \[3\]"):
+        agent.act(bad)
+    with pytest.raises(ValueError, match=r"next_obs has non-finite values in dims \[3\]"):
+        agent.observe(START, np.zeros(2), -1.0, bad)
+    with pytest.raises(ValueError, match="shape"):
+        agent.act(np.zeros(5))
+    assert len(agent.buffer) == 0
+
+
+def test_checkpoint_of_another_agent_is_refused(tmp_path):
+    make_agent(cfg_for("mppi")).save(tmp_path / "m.pt")
+    with pytest.raises(ValueError, match="mppi"):
+        make_agent(cfg_for("sac")).load(tmp_path / "m.pt")
+
+
+def test_buffer_holds_the_whole_run():
+    agent = make_agent(cfg_for("mppi", **{"learner.buffer_capacity": 10, "task.train_steps": 300}))
+    assert agent.buffer.capacity >= 300
+
+
+def test_cuda_without_gpu_is_a_clear_error():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    with pytest.raises(ValueError, match="CUDA"):
+        make_agent(cfg_for("mppi", **{"learner.device": "cuda"}))
+
+
+def test_pd_baseline_from_factory():
+    pytest.importorskip("services.learner.pd")
+    agent = make_agent(cfg_for("pd"))
+    a = agent.act(START, explore=False)
+    assert a.shape == (2,) and np.all(np.abs(a) <= 1.0)
