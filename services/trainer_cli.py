@@ -1,0 +1,219 @@
+"""CLI for the in-process run: ``softstewart train`` and ``softstewart report``.
+
+Both commands import their heavy parts (torch, the sim, matplotlib) inside the
+command body. User mistakes end with one ``error: ...`` line on stderr and exit
+code 2; Ctrl-C ends a run with a checkpoint and exit code 130.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+ALGOS = ("mppi", "maxdiff", "sac", "pd")
+TASKS = ("center", "arbitrary")
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def resolve_config(
+    *,
+    algo: str | None,
+    task: str | None,
+    steps: int | None,
+    seed: int | None,
+    samples: int | None,
+    horizon: int | None,
+    device: str | None,
+    config_file: Path | None,
+    preset: str | None,
+    fault_at: int | None = None,
+    fault_kind: str | None = None,
+):
+    """The run's Config from the options (preset ← --preset or --task, then --config, then flags)."""
+    from services.trainer import TrainError
+    from shared.config import ConfigError, load_config
+
+    if algo is not None and algo not in ALGOS:
+        raise TrainError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
+    if task is not None and task not in TASKS:
+        raise TrainError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    over: dict = {}
+    if algo is not None:
+        over["learner.algo"] = algo
+    if steps is not None:
+        over["task.train_steps"] = steps
+    if seed is not None:
+        over["learner.seed"] = seed
+        over["sim.seed"] = seed
+    if samples is not None:
+        over["learner.samples"] = samples
+    if horizon is not None:
+        over["learner.horizon"] = horizon
+    if device is not None:
+        over["learner.device"] = device
+    if fault_at is not None:
+        over["supervisor.fault_at_step"] = fault_at
+    if fault_kind is not None:
+        over["supervisor.fault_kind"] = fault_kind
+    try:
+        cfg = load_config(preset or task or "center", config_file, over)
+    except ConfigError as e:
+        raise TrainError(str(e)) from None
+    if task is not None and cfg.task.name != task:
+        raise TrainError(f"--task {task} contradicts the preset/config, whose task is {cfg.task.name!r}")
+    return cfg
+
+
+def _resume_config(run_dir: Path, given: dict, steps: int | None, device: str | None):
+    """The resumed run's own config; only --steps and --device may change it."""
+    from services.trainer import TrainError, latest_checkpoint, read_run_config
+    from shared.config import ConfigError, replace
+
+    if not run_dir.is_dir():
+        raise TrainError(f"--resume {run_dir}: no such run directory")
+    cfg = read_run_config(run_dir)
+    have = {
+        "algo": cfg.learner.algo,
+        "task": cfg.task.name,
+        "seed": cfg.learner.seed,
+        "samples": cfg.learner.samples,
+        "horizon": cfg.learner.horizon,
+    }
+    for key, value in given.items():
+        if value is not None and value != have[key]:
+            raise TrainError(
+                f"--resume {run_dir}: that run has {key} {have[key]!r}, not {value!r} "
+                "(a resumed run keeps its config; only --steps and --device may change)"
+            )
+    if latest_checkpoint(run_dir) is None:
+        raise TrainError(f"--resume {run_dir}: the run has no complete checkpoint")
+    over = {}
+    if steps is not None:
+        over["task.train_steps"] = steps
+    if device is not None:
+        over["learner.device"] = device
+    try:
+        return replace(cfg, **over) if over else cfg
+    except ConfigError as e:
+        raise TrainError(str(e)) from None
+
+
+def _human(summary: dict) -> str:
+    ev = summary["eval"]
+    return (
+        f"{summary['algo']}/{summary['task']} seed {summary['seed']}: {summary['steps']} steps, "
+        f"eval ({ev['protocol']}, {ev['n_segments']} setpoints) mean error {100 * ev['mean_error_m']:.2f} "
+        f"± {100 * ev['std_error_m']:.2f} cm, MSE {ev['mse_m2']:.2e} m², arc {ev['arc_length_m']:.3f} m; "
+        f"plan p50 {summary['plan_ms_p50']:.1f} ms p99 {summary['plan_ms_p99']:.1f} ms; "
+        f"{summary['wall_s']:.1f} s\nrun directory: {summary['run_dir']}"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def train(
+        algo: Optional[str] = typer.Option(None, help="mppi | maxdiff | sac | pd (default: the config's)"),
+        task: Optional[str] = typer.Option(None, help="center | arbitrary (selects the paper preset)"),
+        steps: Optional[int] = typer.Option(None, help="training steps (default: the preset's, Table II)"),
+        seed: Optional[int] = typer.Option(None, help="seed of agent, sim and curriculum"),
+        samples: Optional[int] = typer.Option(None, help="MPPI samples"),
+        horizon: Optional[int] = typer.Option(None, help="MPPI planning horizon"),
+        device: Optional[str] = typer.Option(None, help="cpu | cuda | cuda:N"),
+        out: Optional[Path] = typer.Option(
+            None, help="run directory (default: runs/<algo>-<task>-s<seed>-<time>)"
+        ),
+        resume: Optional[Path] = typer.Option(None, help="continue this run from its last checkpoint"),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML file merged over the preset"),
+        preset: Optional[str] = typer.Option(None, help="center | arbitrary | cpu"),
+        eval_steps: Optional[int] = typer.Option(None, help="shorten evaluation to N steps per setpoint"),
+        fault_at: Optional[int] = typer.Option(None, help="inject a fault at this training step"),
+        fault: Optional[str] = typer.Option(None, help="buckle | break (with --fault-at)"),
+        as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON line"),
+    ) -> None:
+        """Single-shot training on the simulated rig in one process, then the paper's evaluation."""
+        from services.trainer import Interrupted, Trainer, TrainError
+
+        try:
+            if resume is not None:
+                if out is not None and out.resolve() != resume.resolve():
+                    raise TrainError("--resume continues a run in its own directory; drop --out")
+                for name, v in (("--config", config), ("--preset", preset), ("--fault-at", fault_at)):
+                    if v is not None:
+                        raise TrainError(f"{name} cannot change a resumed run; it keeps its config.toml")
+                given = {"algo": algo, "task": task, "seed": seed, "samples": samples, "horizon": horizon}
+                if algo is not None and algo not in ALGOS:
+                    raise TrainError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
+                if task is not None and task not in TASKS:
+                    raise TrainError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+                cfg = _resume_config(resume, given, steps, device)
+                run_dir = resume
+            else:
+                cfg = resolve_config(
+                    algo=algo,
+                    task=task,
+                    steps=steps,
+                    seed=seed,
+                    samples=samples,
+                    horizon=horizon,
+                    device=device,
+                    config_file=config,
+                    preset=preset,
+                    fault_at=fault_at,
+                    fault_kind=fault,
+                )
+                if out is None:
+                    stamp = time.strftime("%Y%m%d-%H%M%S")
+                    out = (
+                        Path(cfg.supervisor.runs_dir)
+                        / f"{cfg.learner.algo}-{cfg.task.name}-s{cfg.learner.seed}-{stamp}"
+                    )
+                if (out / "config.toml").exists():
+                    raise TrainError(
+                        f"{out} already holds a run; --resume {out} continues it, or pick another --out"
+                    )
+                run_dir = out
+            if eval_steps is not None and eval_steps <= 0:
+                raise TrainError("--eval-steps must be > 0")
+            try:
+                trainer = Trainer(cfg, run_dir, resume=resume is not None, eval_steps=eval_steps)
+            except ValueError as e:
+                raise TrainError(str(e)) from None
+            summary = trainer.run()
+        except TrainError as e:
+            _fail(str(e))
+        except Interrupted as e:
+            typer.echo(f"stopped: {e}", err=True)
+            raise typer.Exit(130) from None
+        except (ValueError, ModuleNotFoundError) as e:
+            # bad values met inside the agent or sim (e.g. an unavailable device)
+            _fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+        if as_json:
+            sys.stdout.write(json.dumps(summary) + "\n")
+        else:
+            typer.echo(_human(summary))
+
+    @app.command()
+    def report(
+        run_dirs: list[Path] = typer.Argument(..., help="one or more run directories"),
+        out: Optional[Path] = typer.Option(
+            None, help="where the PNGs and table go (default: RUN_DIR/report)"
+        ),
+    ) -> None:
+        """Figures (reward curve, evaluation paths, log-MSE heatmap) and a Table III-like summary."""
+        from services.report import ReportError, make_report
+
+        try:
+            files = make_report(run_dirs, out)
+        except ReportError as e:
+            _fail(str(e))
+        for f in files:
+            typer.echo(str(f))
