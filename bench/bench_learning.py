@@ -1,0 +1,220 @@
+"""Learning benchmark: `softstewart train` for each algorithm × seed, then a JSON summary on stdout.
+
+    .venv/bin/python bench/bench_learning.py --algos mppi,maxdiff,sac --seeds 0,1,2,3,4 \
+        --task center --steps 10000 --out runs/bench-center
+
+Each run is its own subprocess (``python -m services.cli train ... --json``)
+with its own run directory ``OUT/<algo>-s<seed>``. Built for long, unattended
+benchmarks: a run that fails or times out is recorded with its error and the
+others go on; a run directory that already holds a finished run of the asked
+length is reused; one with a checkpoint is resumed (so re-running the same
+command after a crash or Ctrl-C picks up where it stopped). Progress lines go
+to stderr; the last stdout line is the JSON summary (also written to
+OUT/bench_learning.json): per run the trainer's summary, per algorithm the
+mean evaluation error and std over its seeds (as Table III averages them),
+the plan latency and the time taken.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+ALGOS = ("mppi", "maxdiff", "sac", "pd")
+
+
+def _csv(text: str, cast=str) -> list:
+    return [cast(x) for x in text.split(",") if x.strip()]
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--algos", default="mppi,maxdiff,sac", help="comma-separated: mppi,maxdiff,sac,pd")
+    p.add_argument("--seeds", default="0", help="comma-separated integers")
+    p.add_argument("--task", default="center", choices=("center", "arbitrary"))
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: the preset's)")
+    p.add_argument("--samples", type=int, default=None)
+    p.add_argument("--horizon", type=int, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--preset", default=None, help="e.g. cpu")
+    p.add_argument("--config", default=None, help="TOML merged over the preset")
+    p.add_argument("--eval-steps", type=int, default=None, help="shorten the evaluation (smoke runs)")
+    p.add_argument("--out", default=None, help="benchmark directory (default: runs/bench-<task>-<time>)")
+    p.add_argument("--timeout-s", type=float, default=0, help="per-run wall limit; 0 = none")
+    p.add_argument("--fresh", action="store_true", help="never reuse or resume existing run directories")
+    a = p.parse_args(argv)
+    a.algos = _csv(a.algos)
+    bad = [x for x in a.algos if x not in ALGOS]
+    if bad:
+        p.error(f"unknown algorithm(s) {', '.join(bad)}; choose from {', '.join(ALGOS)}")
+    try:
+        a.seeds = _csv(a.seeds, int)
+    except ValueError:
+        p.error("--seeds takes comma-separated integers")
+    if not a.algos or not a.seeds:
+        p.error("need at least one algorithm and one seed")
+    if a.steps is not None and a.steps <= 0:
+        p.error("--steps must be > 0")
+    return a
+
+
+def _last_json(text: str) -> dict | None:
+    for line in reversed(text.strip().splitlines()):
+        line = line.strip()
+        if line.startswith("{"):
+            try:
+                return json.loads(line)
+            except json.JSONDecodeError:
+                return None
+    return None
+
+
+def _one(a: argparse.Namespace, algo: str, seed: int, run_dir: Path) -> dict:
+    """Train (or reuse / resume) one run; never raises."""
+    summary_file = run_dir / "summary.json"
+    if not a.fresh and summary_file.is_file():
+        try:
+            s = json.loads(summary_file.read_text())
+            if a.steps is None or s.get("steps") == a.steps:
+                s["reused"] = True
+                return {"ok": True, **s}
+        except json.JSONDecodeError:
+            pass
+    cmd = [sys.executable, "-m", "services.cli", "train", "--json"]
+    resumable = not a.fresh and (run_dir / "config.toml").is_file() and (run_dir / "checkpoints").is_dir()
+    if resumable:
+        cmd += ["--resume", str(run_dir)]
+    else:
+        if run_dir.exists() and a.fresh:
+            import shutil
+
+            shutil.rmtree(run_dir)
+        cmd += ["--algo", algo, "--task", a.task, "--seed", str(seed), "--out", str(run_dir)]
+        for flag, v in (("--samples", a.samples), ("--horizon", a.horizon), ("--preset", a.preset)):
+            if v is not None:
+                cmd += [flag, str(v)]
+        if a.config:
+            cmd += ["--config", a.config]
+    if a.steps is not None:
+        cmd += ["--steps", str(a.steps)]
+    if a.device:
+        cmd += ["--device", a.device]
+    if a.eval_steps is not None:
+        cmd += ["--eval-steps", str(a.eval_steps)]
+    t0 = time.perf_counter()
+    try:
+        r = subprocess.run(
+            cmd,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=a.timeout_s if a.timeout_s > 0 else None,
+        )
+    except subprocess.TimeoutExpired:
+        return {
+            "ok": False,
+            "algo": algo,
+            "seed": seed,
+            "error": f"timed out after {a.timeout_s:.0f} s",
+            "wall_s": time.perf_counter() - t0,
+            "run_dir": str(run_dir),
+        }
+    s = _last_json(r.stdout)
+    if r.returncode != 0 or s is None:
+        tail = [x for x in r.stderr.replace("\r", "\n").splitlines() if x.strip()][-3:]
+        return {
+            "ok": False,
+            "algo": algo,
+            "seed": seed,
+            "rc": r.returncode,
+            "error": " | ".join(tail),
+            "wall_s": time.perf_counter() - t0,
+            "run_dir": str(run_dir),
+        }
+    return {"ok": True, "resumed": resumable, **s}
+
+
+def _mean(xs: list[float]) -> float | None:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return sum(xs) / len(xs) if xs else None
+
+
+def aggregate(results: list[dict]) -> dict:
+    per: dict[str, dict] = {}
+    for algo in dict.fromkeys(r["algo"] for r in results):
+        ok = [r for r in results if r["algo"] == algo and r["ok"]]
+        errs = [r["eval"]["mean_error_m"] for r in ok]
+        per[algo] = {
+            "runs_ok": len(ok),
+            "runs_failed": sum(1 for r in results if r["algo"] == algo and not r["ok"]),
+            "mean_error_m": _mean(errs),
+            "std_error_m": _mean([r["eval"]["std_error_m"] for r in ok]),
+            "seed_spread_m": (
+                math.sqrt(_mean([(e - _mean(errs)) ** 2 for e in errs])) if len(errs) > 1 else None
+            ),
+            "mse_m2": _mean([r["eval"]["mse_m2"] for r in ok]),
+            "arc_length_m": _mean([r["eval"]["arc_length_m"] for r in ok]),
+            "plan_ms_p50": _mean([r["plan_ms_p50"] for r in ok]),
+            "plan_ms_p99": _mean([r["plan_ms_p99"] for r in ok]),
+            "wall_s_mean": _mean([r["wall_s"] for r in ok]),
+        }
+    return per
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parse(argv)
+    out = Path(a.out) if a.out else REPO / "runs" / f"bench-{a.task}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = []
+    total = len(a.algos) * len(a.seeds)
+    for algo in a.algos:
+        for seed in a.seeds:
+            run_dir = out / f"{algo}-s{seed}"
+            print(
+                f"[bench] {len(results) + 1}/{total} {algo} seed {seed} → {run_dir}",
+                file=sys.stderr,
+                flush=True,
+            )
+            try:
+                res = _one(a, algo, seed, run_dir)
+            except KeyboardInterrupt:
+                print("[bench] interrupted; re-run the same command to resume", file=sys.stderr)
+                return 130
+            res.setdefault("algo", algo)
+            res.setdefault("seed", seed)
+            results.append(res)
+            if res["ok"]:
+                ev = res["eval"]
+                print(
+                    f"[bench]   mean error {100 * ev['mean_error_m']:.2f} ± {100 * ev['std_error_m']:.2f} cm, "
+                    f"{res['wall_s']:.0f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            else:
+                print(f"[bench]   FAILED: {res['error']}", file=sys.stderr, flush=True)
+    summary = {
+        "bench": "learning",
+        "task": a.task,
+        "steps": a.steps,
+        "seeds": a.seeds,
+        "out": str(out),
+        "wall_s": time.perf_counter() - t0,
+        "per_algo": aggregate(results),
+        "runs": results,
+    }
+    (out / "bench_learning.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps(summary))
+    return 0 if all(r["ok"] for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
