@@ -88,6 +88,8 @@ class Lifecycle:
         self.seg_step = 0
         self.after_eval = "stop"
         self._paths: list[list[tuple[float, float]]] = []
+        self._acts: list[list[tuple[float, float]]] = []
+        self._last_xy: tuple[float, float] | None = None
         self.evals: list[dict] = []  # summaries of finished evaluations
 
     # -- what the service publishes ----------------------------------------------------------
@@ -215,8 +217,9 @@ class Lifecycle:
         return [Effect("fault", self.step, {"kind": kind, "scheduled": False})]
 
     # -- the clock ---------------------------------------------------------------------------
-    def on_step(self, puck_xy_m: tuple[float, float] | None = None) -> list[Effect]:
-        """One control step happened (the learner acted). ``puck_xy_m``: where the puck was.
+    def on_step(self, puck_xy_m: tuple[float, float] | None = None, action=None) -> list[Effect]:
+        """One control step happened (the learner acted). ``puck_xy_m``: where the puck was
+        when the learner acted (its state), ``action``: what it did.
 
         Steps outside train and eval (paused, idle, stopped) are not counted.
         """
@@ -232,7 +235,13 @@ class Lifecycle:
         if self.phase == "eval":
             self.step += 1
             if puck_xy_m is not None and np.all(np.isfinite(puck_xy_m)):
-                self._paths[self.seg_index].append((float(puck_xy_m[0]), float(puck_xy_m[1])))
+                self._last_xy = (float(puck_xy_m[0]), float(puck_xy_m[1]))
+            if self._last_xy is not None:
+                if self.seg_step == 0 and self.seg_index > 0:
+                    self._paths[self.seg_index - 1].append(self._last_xy)  # where the previous leg ended
+                self._paths[self.seg_index].append(self._last_xy)
+                a = (0.0, 0.0) if action is None else (float(action[0]), float(action[1]))
+                self._acts[self.seg_index].append(a)
             self.seg_step += 1
             if self.seg_step < self.segments[self.seg_index].steps:
                 return []
@@ -260,6 +269,7 @@ class Lifecycle:
         self.seg_step = 0
         self.after_eval = after
         self._paths = [[] for _ in self.segments]
+        self._acts = [[] for _ in self.segments]
         self.phase = "eval"
         return [
             Effect(
@@ -285,7 +295,7 @@ class Lifecycle:
 
     def _end_eval(self) -> list[Effect]:
         summary = self._summary()
-        summary.update(step=self.step, train_step=self.train_step, protocol=self.cfg.task.eval_protocol)
+        summary.update(step=self.step, trained_steps=self.train_step, protocol=self.cfg.task.eval_protocol)
         self.evals.append(summary)
         effects = [Effect("eval_end", self.step, {"summary": summary})]
         self.segments = []
@@ -298,16 +308,32 @@ class Lifecycle:
         return effects + self.stop("evaluation done")
 
     def _summary(self) -> dict:
-        """Metrics over the segments that have a path (a segment needs ≥ 2 positions).
+        """Metrics as the in-process trainer writes them, plus the paths for ``eval_traj.npz``.
 
-        The path of a segment is the puck position at each of its steps: the first
-        is where the segment began, so T steps score T − 1 − skip positions.
+        A segment's path is the puck position at each of its T steps (the first is
+        where it began) and then where the next segment began: T + 1 points, as
+        ``evaluation.segment_metrics`` expects. The last segment has no successor,
+        so its final position is repeated. A step without a valid state repeats
+        the last known position. Segments with too few positions are left out.
         """
-        paths, segs = [], []
-        for path, seg in zip(self._paths, self.segments, strict=True):
+        if self._paths and self._paths[-1]:
+            self._paths[-1].append(self._paths[-1][-1])
+        paths, segs, acts = [], [], []
+        for path, act, seg in zip(self._paths, self._acts, self.segments, strict=True):
             if len(path) >= seg.skip_steps + 2:
                 paths.append(np.asarray(path))
+                acts.append(np.asarray(act))
                 segs.append(seg)
         if not segs:
             return {"n_segments": 0, "segments": [], "error": "no valid puck positions during evaluation"}
-        return evaluation.summarise(paths, segs)
+        out = evaluation.summarise(paths, segs)
+        out["steps_per_setpoint"] = segs[0].steps
+        out["skip_steps"] = segs[0].skip_steps
+        out["traj"] = {
+            "paths_xy_m": [p.tolist() for p in paths],
+            "setpoints_xy_m": [list(s.setpoint_xy_m) for s in segs],
+            "actions": [a.tolist() for a in acts],
+            "skip_steps": [s.skip_steps for s in segs],
+            "released": [s.release_xy_m is not None for s in segs],
+        }
+        return out

@@ -6,8 +6,11 @@
 * ``run.json``        run id, algorithm, task, preset, rig, created/stopped (UTC), final status
 * ``events.jsonl``    every lifecycle event: start, pause, resume, setpoint, fault, eval_*, stop, service_*
 * ``transitions.jsonl`` every control step: obs_t, a_t, r_{t+1}, obs_{t+1}, setpoint, phase, stamps
-* ``metrics.jsonl``   periodic rows (step, mean reward, mean distance error, learner stats)
-* ``eval.json``       the last evaluation summary (``evaluation.summarise``) and ``eval_<k>.json`` for each
+* ``metrics.jsonl``   one line per training step, as the in-process trainer writes it (step = training
+                      step, reward, puck_xy_m, setpoint_xy_m, action, alpha, fault when one was injected)
+* ``learner.jsonl``   the learner's periodic stats (plan latency, deadline misses, losses)
+* ``eval.json``       the last evaluation summary (``evaluation.summarise``), ``eval_<k>.json`` for each,
+                      and ``eval_traj.npz`` (paths, setpoints, actions), the files ``softstewart report`` reads
 
 Files are line-buffered JSON, flushed on every write, so a crash loses at most
 the line being written and a run can be inspected while it goes on.
@@ -87,7 +90,7 @@ class RunRecorder:
         self._write_meta()
         self._files = {
             name: open(self.dir / f"{name}.jsonl", "a", buffering=1)
-            for name in ("events", "transitions", "metrics")
+            for name in ("events", "transitions", "metrics", "learner")
         }
         self.n_transitions = 0
         self.n_evals = len(list(self.dir.glob("eval_*.json")))
@@ -113,13 +116,49 @@ class RunRecorder:
     def metrics(self, row: dict) -> None:
         self._line("metrics", row)
 
+    def learner(self, row: dict) -> None:
+        self._line("learner", row)
+
     def evaluation(self, summary: dict) -> Path:
+        """Write an evaluation summary; its ``traj`` part (if any) goes to ``eval_traj.npz``."""
+        summary = dict(summary)
+        traj = summary.pop("traj", None)
         path = self.dir / f"eval_{self.n_evals}.json"
         text = json.dumps(_clean(summary), indent=1)
         path.write_text(text)
-        (self.dir / "eval.json").write_text(text)
+        tmp = self.dir / "eval.json.tmp"
+        tmp.write_text(text)
+        tmp.replace(self.dir / "eval.json")
+        if traj and traj.get("paths_xy_m"):
+            self._write_traj(traj)
         self.n_evals += 1
         return path
+
+    def _write_traj(self, traj: dict) -> None:
+        n = max(len(p) for p in traj["paths_xy_m"])
+        m = max((len(a) for a in traj["actions"]), default=0)
+
+        def pad(rows, length, width=2):
+            # legs cut short (a lost state) are padded with their last row so they stack
+            out = np.zeros((len(rows), length, width))
+            for i, r in enumerate(rows):
+                r = np.asarray(r, float).reshape(-1, width)
+                if len(r):
+                    out[i, : len(r)] = r
+                    out[i, len(r) :] = r[-1]
+            return out
+
+        tmp = self.dir / "eval_traj.npz.tmp"
+        with open(tmp, "wb") as f:
+            np.savez_compressed(
+                f,
+                paths_xy_m=pad(traj["paths_xy_m"], n),
+                setpoints_xy_m=np.asarray(traj["setpoints_xy_m"], float),
+                actions=pad(traj["actions"], m),
+                skip_steps=np.asarray(traj["skip_steps"]),
+                released=np.asarray(traj["released"], bool),
+            )
+        tmp.replace(self.dir / "eval_traj.npz")
 
     def update_meta(self, **fields: Any) -> None:
         self.meta.update(fields)
@@ -153,6 +192,7 @@ class _Pending:
     state_seq: int
     capture_ns: int
     command_stamp_ns: int
+    extra: dict
 
 
 class TransitionAssembler:
@@ -178,7 +218,9 @@ class TransitionAssembler:
         state_seq: int = -1,
         capture_ns: int = 0,
         command_stamp_ns: int = 0,
+        extra: dict | None = None,
     ) -> dict | None:
+        """``extra``: more fields of this step's row (training step, alpha, fault)."""
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape != (9,):
             raise ValueError(f"observation must have shape (9,), got {obs.shape}")
@@ -190,7 +232,7 @@ class TransitionAssembler:
             nxt = obs.copy()
             nxt[7:9] = p.obs[7:9]
             out = self._row(p, nxt)
-        self._pending = _Pending(step, phase, obs, act, state_seq, capture_ns, command_stamp_ns)
+        self._pending = _Pending(step, phase, obs, act, state_seq, capture_ns, command_stamp_ns, dict(extra or {}))
         return out
 
     def cut(self) -> dict | None:
@@ -211,4 +253,5 @@ class TransitionAssembler:
             "state_seq": p.state_seq,
             "capture_ns": p.capture_ns,
             "command_stamp_ns": p.command_stamp_ns,
+            **p.extra,
         }

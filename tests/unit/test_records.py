@@ -64,3 +64,29 @@ def test_run_directory_holds_config_events_transitions_metrics_and_eval(tmp_path
 def test_bad_run_ids_are_refused(bad):
     with pytest.raises(ValueError, match="bad run id"):
         check_run_id(bad)
+
+
+def test_a_supervised_run_directory_is_what_softstewart_report_reads(tmp_path):
+    from services.report import make_report
+    from services.supervisor.lifecycle import Lifecycle
+
+    cfg = load_config("center", overrides={"task.train_steps": 6})
+    lc = Lifecycle("r", cfg, eval_steps_per_setpoint=4)
+    rec = RunRecorder(tmp_path, "r", cfg, {"algo": "pd"})
+    lc.start()
+    summary = None
+    for k in range(6 + 6 * 4):
+        for e in lc.on_step((0.1 - 0.004 * k, 0.02), (0.1, -0.1)):
+            if e.kind == "eval_end":
+                summary = e.data["summary"]
+        if k < 6:
+            rec.metrics({"step": k, "reward": -1.0 + 0.1 * k})
+    assert lc.phase == "stopped" and summary is not None
+    # every leg has its T steps plus the position where it ended
+    assert [len(p) for p in summary["traj"]["paths_xy_m"]] == [5] * 6
+    rec.evaluation(summary)
+    rec.close()
+    with np.load(tmp_path / "r" / "eval_traj.npz") as z:
+        assert z["paths_xy_m"].shape == (6, 5, 2) and z["released"].all()
+    files = make_report([tmp_path / "r"], tmp_path / "report")
+    assert any(f.name == "eval_paths.png" for f in files)
