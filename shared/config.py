@@ -237,6 +237,19 @@ class SupervisorConfig(_Section):
     watched: tuple[str, ...] = ("sim", "perception", "actuation", "learner")
     runs_dir: str = "runs"
     rpc_timeout_s: PosFloat = 2.0
+    schedule_hz: PosFloat = 20.0  # Schedule and Setpoint are re-published this often (wall) besides on change
+    eval_after_train: bool = True  # run the task's evaluation protocol when training ends, then stop
+    eval_steps_per_setpoint: NonNegInt = 0  # 0: task.eval_steps_per_setpoint; fewer for smoke runs
+
+
+class LearnerServiceConfig(_Section):
+    """The learner service's control and training loops (learner service)."""
+
+    state_max_age_s: PosFloat = 0.2  # a State older than this (wall clock) is stale: the learner holds
+    schedule_max_age_s: PosFloat = 1.0  # no Schedule for this long: the supervisor is gone, hold
+    stats_period_s: PosFloat = 1.0  # LearnerStats publication period (wall clock)
+    checkpoint_dir: str = ""  # empty: <supervisor.runs_dir>/<run_id>/learner
+    max_update_debt: PosInt = 2  # the training thread never owes more update() calls than this
 
 
 class Config(_Section):
@@ -253,6 +266,7 @@ class Config(_Section):
     perception: PerceptionConfig = PerceptionConfig()
     learner: LearnerConfig = LearnerConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
+    learner_service: LearnerServiceConfig = LearnerServiceConfig()
 
 
 PRESETS = ("center", "arbitrary", "cpu")
