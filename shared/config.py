@@ -183,6 +183,13 @@ class CameraConfig(_Section):
     base_tag_id: NonNegInt = 1
     top_tag_size_m: PosFloat = 0.06  # black edge length
     base_tag_size_m: PosFloat = 0.06
+    # Where the tags sit. The top tag is on a tab beyond the plate's +x corner, outside the walls,
+    # so the puck never hides it; the base tag is beside the plate where the top plate cannot cover it.
+    top_tag_xy_m: tuple[float, float] = (0.285, 0.0)  # tag centre in the plate frame (from the plate centre)
+    top_tag_above_plate_m: float = 0.0  # tag surface above the plate surface (mount thickness)
+    base_tag_xy_m: tuple[float, float] = (-0.40, 0.0)  # tag centre in the base frame
+    puck_above_plate_m: NonNegFloat = 0.02  # the puck's visible rim circle above the plate surface
+    noise_std: NonNegFloat = 2.0  # sim: sensor noise, grey levels (1 sigma)
 
 
 class PerceptionConfig(_Section):
@@ -190,8 +197,17 @@ class PerceptionConfig(_Section):
 
     quad_decimate: PosFloat = 2.0
     nthreads: PosInt = 1
+    quad_sigma: NonNegFloat = 0.0  # Gaussian blur before quad detection (apriltag)
+    decode_sharpening: NonNegFloat = 0.25
+    max_hamming: NonNegInt = 1  # reject tag decodes with more corrected bits
+    min_decision_margin: NonNegFloat = 20.0  # reject weak tag decodes
+    tag_roi_margin_px: PosInt = 60  # search a tag this far around its last corners first
+    tag_hold_s: NonNegFloat = 0.1  # a lost tag's last pose stands in for this long (then plate invalid)
     puck_search_px: PosInt = 80  # search window half-size around the last puck
-    vel_filter_hz: PosFloat = 8.0
+    puck_radius_tol: Annotated[float, Meta(gt=0, lt=1)] = 0.2  # accepted rim radius: expected ± this fraction
+    hough_edge_threshold: PosFloat = 120.0  # Canny high threshold (HoughCircles param1)
+    hough_min_score: Annotated[float, Meta(gt=0, le=1)] = 0.75  # HOUGH_GRADIENT_ALT circle perfectness (param2)
+    vel_filter_hz: PosFloat = 8.0  # low-pass cutoff on the finite-difference puck velocity
 
 
 class LearnerConfig(_Section):
