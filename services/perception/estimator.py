@@ -1,0 +1,149 @@
+"""From a grayscale frame to a ``State``: tags → plate pose, puck → plate coordinates, velocity, validity.
+
+``Estimator.process(gray, capture_stamp_ns)`` is the whole perception pipeline
+for one frame, pure apart from its own memory (last tag poses, last puck
+pixel, velocity filter); the service only feeds it frames and publishes what it
+returns. Validity:
+
+* ``plate_valid``: both tags seen in this frame, or a lost one seen within
+  ``perception.tag_hold_s`` (its last pose stands in; a tag flickering for a
+  frame should not make the platform drop to level).
+* ``puck_valid``: the plate is valid, the puck was found in this frame and its
+  ray hit lies on the plate. When it is not, the last position is kept in the
+  message (flagged invalid) and the velocity filter restarts on reacquisition.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from services.perception.puck import PuckDetector, ray_cast
+from services.perception.tags import PlatePose, TagPose, TagTracker, plate_pose
+from shared.config import Config
+from shared.schemas import State
+
+
+class VelocityFilter:
+    """First-order low-pass on the finite-difference velocity, with the true frame spacing."""
+
+    def __init__(self, cutoff_hz: float, max_gap_s: float = 0.25):
+        self.cutoff_hz = cutoff_hz
+        self.max_gap_s = max_gap_s
+        self.reset()
+
+    def reset(self) -> None:
+        self._t_ns: int | None = None
+        self._xy = np.zeros(2)
+        self.vel = np.zeros(2)
+
+    def update(self, t_ns: int, xy) -> np.ndarray:
+        xy = np.asarray(xy, float)
+        if self._t_ns is not None and t_ns <= self._t_ns:
+            return self.vel  # a repeated or out-of-order frame says nothing about motion
+        if self._t_ns is None or (t_ns - self._t_ns) * 1e-9 > self.max_gap_s:
+            # first sample, or the puck was lost for long: no usable difference
+            self.vel = np.zeros(2)
+            self._t_ns, self._xy = t_ns, xy
+            return self.vel
+        dt = (t_ns - self._t_ns) * 1e-9
+        raw = (xy - self._xy) / dt
+        alpha = 1.0 - math.exp(-2 * math.pi * self.cutoff_hz * dt)
+        self.vel = self.vel + alpha * (raw - self.vel)
+        self._t_ns, self._xy = t_ns, xy
+        return self.vel
+
+
+@dataclass
+class Stats:
+    frames: int = 0
+    plate_valid: int = 0
+    puck_valid: int = 0
+    tag_held: int = 0
+    process_ms: list[float] = field(default_factory=list)  # recent per-frame times (ring of 1000)
+
+    def add_time(self, ms: float) -> None:
+        if len(self.process_ms) >= 1000:
+            del self.process_ms[:500]
+        self.process_ms.append(ms)
+
+
+def _inside_hexagon(xy, side_m: float, margin_m: float) -> bool:
+    apothem = side_m * math.sqrt(3) / 2 + margin_m
+    for k in range(6):
+        a = math.pi / 6 + k * math.pi / 3
+        if xy[0] * math.cos(a) + xy[1] * math.sin(a) > apothem:
+            return False
+    return True
+
+
+class Estimator:
+    """The perception pipeline; one instance per camera, called from one thread."""
+
+    def __init__(self, cfg: Config, K: np.ndarray, dist: np.ndarray | None = None):
+        self.cfg = cfg
+        self.cam, self.perc = cfg.camera, cfg.perception
+        self.K = np.asarray(K, float)
+        self.dist = None if dist is None or not np.any(dist) else np.asarray(dist, float).ravel()
+        self.tags = TagTracker(self.cam, self.perc, self.K, self.dist)
+        self.puck = PuckDetector(self.cam, self.perc, cfg.geometry.puck_radius_m, self.K)
+        self.vel = VelocityFilter(self.perc.vel_filter_hz)
+        self._held: dict[int, tuple[TagPose, int]] = {}  # tag id → (pose, capture ns)
+        self._last_xy = (0.0, 0.0)
+        self._last_rpy = (0.0, 0.0, 0.0)
+        self.last_plate: PlatePose | None = None
+        self.last_puck_px: np.ndarray | None = None
+        self.stats = Stats()
+
+    def _pose(self, found: dict[int, TagPose], tag_id: int, t_ns: int) -> TagPose | None:
+        if tag_id in found:
+            self._held[tag_id] = (found[tag_id], t_ns)
+            return found[tag_id]
+        held = self._held.get(tag_id)
+        if held is not None and 0 <= (t_ns - held[1]) * 1e-9 <= self.perc.tag_hold_s:
+            self.stats.tag_held += 1
+            return held[0]
+        return None
+
+    def process(self, gray: np.ndarray, capture_stamp_ns: int) -> State:
+        """The State for one frame (seq and stamp_ns left for the publisher to fill)."""
+        t0 = time.perf_counter()
+        if gray.ndim == 3:
+            gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+        found = self.tags.detect(gray)
+        top = self._pose(found, self.cam.top_tag_id, capture_stamp_ns)
+        base = self._pose(found, self.cam.base_tag_id, capture_stamp_ns)
+        plate = plate_pose(top, base, self.cam) if top is not None and base is not None else None
+        self.last_plate = plate
+        plate_valid = plate is not None
+        if plate_valid:
+            self._last_rpy = tuple(float(a) for a in plate.rpy_rad)
+
+        puck_valid = False
+        px = self.puck.detect(gray, plate) if plate_valid else None
+        self.last_puck_px = None if px is None else px.uv
+        if px is not None:
+            xy = ray_cast(px.uv, plate, self.cam, self.K, self.dist)
+            if xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01):
+                puck_valid = True
+                self._last_xy = xy
+        # a missed frame keeps the filter; a long loss restarts it (VelocityFilter.max_gap_s)
+        vel = self.vel.update(capture_stamp_ns, self._last_xy) if puck_valid else self.vel.vel
+
+        st = self.stats
+        st.frames += 1
+        st.plate_valid += plate_valid
+        st.puck_valid += puck_valid
+        st.add_time((time.perf_counter() - t0) * 1e3)
+        return State(
+            capture_stamp_ns=int(capture_stamp_ns),
+            puck_xy_m=(float(self._last_xy[0]), float(self._last_xy[1])),
+            puck_vel_mps=(float(vel[0]), float(vel[1])),
+            plate_rpy_rad=self._last_rpy,
+            puck_valid=puck_valid,
+            plate_valid=plate_valid,
+        )

@@ -1,0 +1,137 @@
+"""The puck: Hough circles in the image, then a ray cast onto the top plate's plane.
+
+``PuckDetector`` looks for the puck's rim (a circle of known physical radius,
+so of a predictable radius in pixels once the plate's distance is known) first
+in a window around its last position; when it is not there, in the whole frame
+at half resolution, refined at full resolution around the coarse hit.
+
+``ray_cast`` turns the rim centre's pixel into plate coordinates: the pixel's
+ray (after undistortion) meets the plane parallel to the plate surface at the
+rim's height (``camera.puck_above_plate_m``); the hit, expressed in the plate
+frame relative to the plate centre, is the puck position.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from services.perception.tags import PlatePose
+from shared.config import CameraConfig, PerceptionConfig
+
+
+@dataclass(frozen=True)
+class PuckPixel:
+    uv: np.ndarray  # (2,) rim centre, full-frame pixels
+    radius_px: float
+    full_search: bool  # found by the whole-frame search (the window missed)
+
+
+class PuckDetector:
+    def __init__(self, cam: CameraConfig, perc: PerceptionConfig, puck_radius_m: float, K: np.ndarray):
+        self.cam, self.perc = cam, perc
+        self.puck_radius_m = puck_radius_m
+        self.K = np.asarray(K, float)
+        self._last_uv: np.ndarray | None = None
+        self._last_r: float | None = None
+        self.full_searches = 0
+
+    def reset(self) -> None:
+        self._last_uv = None
+
+    def expected_radius_px(self, plate: PlatePose | None) -> float | None:
+        if plate is not None:
+            depth = float(
+                plate.centre_cam_m[2] + self.cam.puck_above_plate_m * plate.R_cam_plate[2, 2]
+            )  # rim's camera z
+            return self.puck_radius_m * self.K[0, 0] / max(depth, 1e-3)
+        return self._last_r
+
+    def detect(self, gray: np.ndarray, plate: PlatePose | None) -> PuckPixel | None:
+        r_exp = self.expected_radius_px(plate)
+        if (
+            r_exp is None
+        ):  # no idea of the scale yet: the whole range from the camera down to 30 % of its height
+            r_lo = self.puck_radius_m * self.K[0, 0] / self.cam.height_above_base_m
+            r_hi = r_lo / 0.3
+        else:
+            r_lo, r_hi = r_exp * (1 - self.perc.puck_radius_tol), r_exp * (1 + self.perc.puck_radius_tol)
+        hit = None
+        if self._last_uv is not None:
+            hit = self._search(gray, self._last_uv, self.perc.puck_search_px, r_lo, r_hi)
+        full = False
+        if hit is None:
+            full = True
+            self.full_searches += 1
+            coarse = self._search_full(gray, r_lo, r_hi)
+            if coarse is not None:
+                hit = self._search(gray, coarse, int(max(r_hi, 8) * 1.5), r_lo, r_hi)
+        if hit is None:
+            self._last_uv = None
+            return None
+        self._last_uv, self._last_r = hit[0], hit[1]
+        return PuckPixel(hit[0], hit[1], full)
+
+    def _hough(self, img: np.ndarray, r_lo: float, r_hi: float):
+        img = cv2.GaussianBlur(img, (5, 5), 1.0)
+        circles = cv2.HoughCircles(
+            img,
+            cv2.HOUGH_GRADIENT_ALT,
+            dp=1.5,
+            minDist=max(2.0 * r_lo, 4.0),
+            param1=self.perc.hough_edge_threshold,
+            param2=self.perc.hough_min_score,
+            minRadius=max(int(np.floor(r_lo)), 2),
+            maxRadius=int(np.ceil(r_hi)),
+        )
+        if circles is None:
+            return []
+        return [c for c in circles.reshape(-1, 3) if r_lo <= c[2] <= r_hi]
+
+    def _search(self, gray: np.ndarray, centre: np.ndarray, half: int, r_lo: float, r_hi: float):
+        h, w = gray.shape
+        half = max(half, int(np.ceil(r_hi)) + 8)
+        u0, v0 = max(int(centre[0]) - half, 0), max(int(centre[1]) - half, 0)
+        u1, v1 = min(int(centre[0]) + half, w), min(int(centre[1]) + half, h)
+        if u1 - u0 < 2 * r_lo or v1 - v0 < 2 * r_lo:
+            return None
+        cands = self._hough(gray[v0:v1, u0:u1], r_lo, r_hi)
+        if not cands:
+            return None
+        # the strongest circle close to where we looked (the list comes best first)
+        c = min(cands[:3], key=lambda c: np.hypot(c[0] + u0 - centre[0], c[1] + v0 - centre[1]))
+        return np.array([c[0] + u0, c[1] + v0], float), float(c[2])
+
+    def _search_full(self, gray: np.ndarray, r_lo: float, r_hi: float):
+        small = cv2.pyrDown(gray)
+        cands = self._hough(small, r_lo / 2, r_hi / 2)
+        if not cands:
+            return None
+        return np.array(cands[0][:2], float) * 2 + 0.5
+
+
+def undistort_pixel(uv: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+    """Normalised image coordinates (x/z, y/z) of a pixel."""
+    if dist is None or not np.any(dist):
+        return np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1]])
+    return cv2.undistortPoints(np.asarray(uv, float).reshape(1, 1, 2), K, dist).reshape(2)
+
+
+def ray_cast(
+    uv: np.ndarray, plate: PlatePose, cam: CameraConfig, K: np.ndarray, dist: np.ndarray | None = None
+):
+    """Puck position (x, y) in the plate frame, metres from the plate centre; None if the ray misses."""
+    xn = undistort_pixel(uv, K, dist)
+    d = np.array([xn[0], xn[1], 1.0])
+    n = plate.R_cam_plate[:, 2]
+    q0 = plate.centre_cam_m + n * cam.puck_above_plate_m
+    denom = float(n @ d)
+    if abs(denom) < 1e-6:
+        return None
+    s = float(n @ q0) / denom
+    if s <= 0:
+        return None
+    p_plate = plate.R_cam_plate.T @ (s * d - plate.centre_cam_m)
+    return float(p_plate[0]), float(p_plate[1])

@@ -1,0 +1,156 @@
+"""AprilTag poses of the top and base plates, and the plate's roll/pitch/yaw relative to the base.
+
+``TagTracker`` finds the two tag36h11 tags with pupil-apriltags. Once a tag has
+been seen it is searched first in a small region of interest around its last
+corners (a crop with shifted principal point), which costs a fraction of a
+full-frame search; a tag not found there is searched in the whole frame.
+
+Poses come from pupil-apriltags (``estimate_tag_pose`` with the calibrated
+pinhole intrinsics). When the calibration has lens distortion, the pose is
+recomputed from the corners with ``cv2.solvePnP`` and the distortion model,
+starting from the library's pose.
+
+Conventions: a pose maps tag coordinates to camera coordinates
+(``p_cam = R @ p_tag + t``); tag frame as in the apriltag library (x right,
+y down on the printed tag, z into it). A tag is glued flat on its plane with
+``R_plane_tag = TAG_IN_PLANE`` (the same constant the sim's renderer uses).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from shared.config import CameraConfig, PerceptionConfig
+from shared.kinematics import euler_from_rotation
+
+TAG_IN_PLANE = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class TagPose:
+    tag_id: int
+    R: np.ndarray  # (3, 3) camera ← tag
+    t: np.ndarray  # (3,) tag centre in the camera frame, metres
+    corners_px: np.ndarray  # (4, 2) in full-frame pixels
+    margin: float  # decision margin (decode confidence)
+
+
+@dataclass(frozen=True)
+class PlatePose:
+    """The top plate relative to the camera and to the base."""
+
+    R_cam_plate: np.ndarray
+    centre_cam_m: np.ndarray  # plate centre (on the plate surface) in the camera frame
+    R_base_plate: np.ndarray
+    rpy_rad: tuple[float, float, float]
+
+
+def plate_pose(top: TagPose, base: TagPose, cam: CameraConfig) -> PlatePose:
+    """Plate pose from the two tag poses and where the top tag sits on the plate (config)."""
+    R_cam_plate = top.R @ TAG_IN_PLANE.T
+    R_cam_base = base.R @ TAG_IN_PLANE.T
+    tag_in_plate = np.array([cam.top_tag_xy_m[0], cam.top_tag_xy_m[1], cam.top_tag_above_plate_m])
+    centre = top.t - R_cam_plate @ tag_in_plate
+    R_base_plate = R_cam_base.T @ R_cam_plate
+    return PlatePose(R_cam_plate, centre, R_base_plate, euler_from_rotation(R_base_plate))
+
+
+# Corners of a tag of edge 1 in the tag frame, in the order pupil-apriltags reports them.
+_UNIT_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+
+
+class TagTracker:
+    """Finds the top and base tags in each frame; remembers where they were to search there first."""
+
+    def __init__(
+        self, cam: CameraConfig, perc: PerceptionConfig, K: np.ndarray, dist: np.ndarray | None = None
+    ):
+        from pupil_apriltags import Detector
+
+        self.cam, self.perc = cam, perc
+        self.K = np.asarray(K, float)
+        self.dist = None if dist is None or not np.any(dist) else np.asarray(dist, float).ravel()
+        self.sizes = {cam.top_tag_id: cam.top_tag_size_m, cam.base_tag_id: cam.base_tag_size_m}
+        if len(self.sizes) != 2:
+            raise ValueError("camera.top_tag_id and camera.base_tag_id must differ")
+        self._det = Detector(
+            families="tag36h11",
+            nthreads=perc.nthreads,
+            quad_decimate=perc.quad_decimate,
+            quad_sigma=perc.quad_sigma,
+            refine_edges=1,
+            decode_sharpening=perc.decode_sharpening,
+        )
+        self._last: dict[int, np.ndarray] = {}  # tag id → last corners (full-frame px)
+        self.full_searches = 0
+        self.roi_searches = 0
+
+    def reset(self) -> None:
+        self._last.clear()
+
+    def detect(self, gray: np.ndarray) -> dict[int, TagPose]:
+        """Poses of the configured tags found in ``gray`` (uint8, H×W), by tag id."""
+        found: dict[int, TagPose] = {}
+        h, w = gray.shape
+        for tag_id, corners in list(self._last.items()):
+            m = self.perc.tag_roi_margin_px
+            u0, v0 = np.floor(corners.min(axis=0)).astype(int) - m
+            u1, v1 = np.ceil(corners.max(axis=0)).astype(int) + m
+            u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
+            if u1 - u0 < 16 or v1 - v0 < 16:
+                continue
+            self.roi_searches += 1
+            for p in self._run(gray[v0:v1, u0:u1], (u0, v0)):
+                if p.tag_id == tag_id:
+                    found[tag_id] = p
+        missing = set(self.sizes) - set(found)
+        if missing:
+            self.full_searches += 1
+            for p in self._run(gray, (0, 0)):
+                if p.tag_id in missing and p.tag_id not in found:
+                    found[p.tag_id] = p
+        self._last = {i: p.corners_px for i, p in found.items()}
+        return found
+
+    def _run(self, img: np.ndarray, offset: tuple[int, int]) -> list[TagPose]:
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        du, dv = offset
+        img = np.ascontiguousarray(img)
+        out = []
+        # one call per tag size (the library takes one size per call); most rigs use one size
+        for size in sorted(set(self.sizes.values())):
+            dets = self._det.detect(
+                img, estimate_tag_pose=True, camera_params=(fx, fy, cx - du, cy - dv), tag_size=size
+            )
+            for d in dets:
+                if self.sizes.get(d.tag_id) != size or d.hamming > self.perc.max_hamming:
+                    continue
+                if d.decision_margin < self.perc.min_decision_margin:
+                    continue
+                corners = np.asarray(d.corners, float) + (du, dv)
+                R, t = np.asarray(d.pose_R, float), np.asarray(d.pose_t, float).ravel()
+                if self.dist is not None:
+                    R, t = self._pnp(corners, size, R, t)
+                out.append(TagPose(int(d.tag_id), R, t, corners, float(d.decision_margin)))
+        return out
+
+    def _pnp(self, corners: np.ndarray, size: float, R0: np.ndarray, t0: np.ndarray):
+        """Pose with the lens distortion, refined from the distortion-free estimate."""
+        rvec0, _ = cv2.Rodrigues(R0)
+        ok, rvec, tvec = cv2.solvePnP(
+            _UNIT_CORNERS * size,
+            corners.reshape(-1, 1, 2),
+            self.K,
+            self.dist,
+            rvec=rvec0.copy(),
+            tvec=t0.reshape(3, 1).copy(),
+            useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+        if not ok:
+            return R0, t0
+        R, _ = cv2.Rodrigues(rvec)
+        return R, tvec.ravel()

@@ -1,0 +1,307 @@
+"""The sim's camera: ground truth (plate pose, puck position) → a grayscale frame with real AprilTags.
+
+A pinhole camera (intrinsics from ``CameraConfig``) hangs ``height_above_base_m``
+above the base, looking straight down; image +u is base +x, image +v is base −y.
+The scene is two planes, each a precomputed texture projected by a homography:
+
+* the base plane (z = 0): a table, the base plate and the base tag (tag36h11,
+  ``base_tag_id``). The camera is fixed relative to it, so it is rendered once.
+* the top plate: the hexagon with its walls and a tab beyond the +x corner that
+  carries the top tag (``top_tag_id``), warped per frame into the plate's
+  bounding box only.
+
+Then the puck (a dark ring around a bright ball, drawn with sub-pixel circles)
+and sensor noise (a pre-generated Gaussian bank, viewed at a random offset per
+frame) are added. Everything costly is done in ``__init__``; ``render`` costs
+one ROI warp, a few circles and two saturating adds (see bench/bench_perception.py).
+
+Tags are drawn with OpenCV's ``DICT_APRILTAG_36h11`` (the same codes
+pupil-apriltags decodes), padded with the one-cell white quiet zone and turned
+180° into the apriltag library's canonical orientation. A tag lies in its
+plane with tag x = plane x, tag y = −plane y, tag z = −plane z (into the
+plane), i.e. ``R_plane_tag = TAG_IN_PLANE``; perception uses the same constant.
+
+Use::
+
+    r = Renderer(cfg)                       # once (builds textures, ~0.1 s)
+    img = r.render(plate_rpy_rad, puck_xy_m, plate_xyz_m=None)   # (H, W) uint8
+
+or ``render(truth_like, cfg)`` with any object carrying ``plate_rpy_rad`` and
+``puck_xy_m`` (and optionally ``plate_xyz_m`` or ``plate_z_m``), e.g. ``Rig.truth()``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from shared.config import Config
+from shared.kinematics import StewartGeometry, hexagon_vertices, rotation
+
+# Pose of a tag in the plane it is glued to (see the module docstring).
+TAG_IN_PLANE = np.diag([1.0, -1.0, -1.0])
+
+# Camera orientation: columns are the camera axes in base coordinates (x right, y down in the
+# image, z along the optical axis, pointing down).
+R_BASE_CAM = np.diag([1.0, -1.0, -1.0])
+
+_TEX_PX_PER_M = 2000.0  # top-plate texture resolution (the camera sees ~1450 px/m at the plate)
+_BASE_PX_PER_M = 1400.0
+
+
+def tag_image(tag_id: int, cells_px: int) -> np.ndarray:
+    """tag36h11 ``tag_id`` in the apriltag library's canonical orientation, with its white quiet zone.
+
+    Returns a (10·cells_px)² uint8 image (0 black, 255 white); the black square is the middle 8 cells.
+    """
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    if not 0 <= tag_id < 587:
+        raise ValueError(f"tag36h11 has ids 0..586, got {tag_id}")
+    marker = cv2.aruco.generateImageMarker(d, tag_id, 8 * cells_px, borderBits=1)
+    marker = np.ascontiguousarray(marker[::-1, ::-1])  # OpenCV draws it turned 180°
+    return cv2.copyMakeBorder(marker, cells_px, cells_px, cells_px, cells_px, cv2.BORDER_CONSTANT, value=255)
+
+
+def camera_matrix(cfg: Config) -> np.ndarray:
+    c = cfg.camera
+    return np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+
+
+def neutral_plate_height_m(cfg: Config) -> float:
+    """Height of the level plate's centre above the base from the rigid model (nominal strut lengths)."""
+    nominal = np.array([s.nominal_len_m for s in cfg.actuation.servos])
+    return StewartGeometry(cfg.geometry, nominal).height_m
+
+
+class Renderer:
+    """Renders frames of the rig; build once, call ``render`` per frame (not thread-safe)."""
+
+    def __init__(self, cfg: Config, seed: int = 0, noise_bank: int = 4):
+        cam = cfg.camera
+        self.cfg = cfg
+        self.w, self.h = cam.width, cam.height
+        self.K = camera_matrix(cfg)
+        self.cam_pos = np.array([0.0, 0.0, cam.height_above_base_m])
+        self.plate_z0_m = neutral_plate_height_m(cfg)
+        if self.plate_z0_m >= cam.height_above_base_m - 0.05:
+            raise ValueError("camera.height_above_base_m must be well above the top plate")
+        self.side_m = cfg.geometry.plate_side_m
+        self.puck_r_m = cfg.geometry.puck_radius_m
+        self.rng = np.random.default_rng(seed)
+        self._build_top_texture()
+        self.background = self._render_base()
+        self._build_noise(noise_bank)
+
+    # ----- precomputation -------------------------------------------------------------------
+
+    def _build_top_texture(self) -> None:
+        cam, s = self.cfg.camera, self.side_m
+        tx, ty = cam.top_tag_xy_m
+        tag_half = cam.top_tag_size_m * 10 / 8 / 2  # with the quiet zone
+        # tab from inside the corner out past the tag
+        tab_x0, tab_x1 = min(s * 0.85, tx - tag_half - 0.01), tx + tag_half + 0.012
+        tab_hy = tag_half + 0.012
+        x0, x1 = min(-s, tx - tag_half) - 0.01, max(s, tab_x1) + 0.01
+        y1 = max(s * math.sqrt(3) / 2, abs(ty) + tab_hy) + 0.01
+        y0 = -y1
+        self._tex_origin = (x0, y1)  # texture pixel (0, 0) is plate (x0, y1): texture "up" is plate +y
+        k = _TEX_PX_PER_M
+        tw, th = int(math.ceil((x1 - x0) * k)), int(math.ceil((y1 - y0) * k))
+
+        def to_px(xy):
+            xy = np.asarray(xy, float)
+            return np.stack([(xy[..., 0] - x0) * k, (y1 - xy[..., 1]) * k], axis=-1)
+
+        hexv = hexagon_vertices(s)
+        tab = np.array([[tab_x0, -tab_hy], [tab_x1, -tab_hy], [tab_x1, tab_hy], [tab_x0, tab_hy]])
+        self._outline_m = [hexv, tab]  # plate-frame polygons that make the top plate's silhouette
+
+        tex = np.zeros((th, tw), np.float32)
+        cv2.fillPoly(tex, [np.round(to_px(tab) * 16).astype(np.int32)], 205.0, cv2.LINE_AA, 4)
+        cv2.fillPoly(tex, [np.round(to_px(hexv) * 16).astype(np.int32)], 120.0, cv2.LINE_AA, 4)  # wall tops
+        wall_m = 0.012
+        inner = hexagon_vertices(s - wall_m / (math.sqrt(3) / 2))
+        cv2.fillPoly(tex, [np.round(to_px(inner) * 16).astype(np.int32)], 172.0, cv2.LINE_AA, 4)
+        # a lamp off to one side: the plate is brighter towards -x,+y
+        yy, xx = np.mgrid[0:th, 0:tw].astype(np.float32)
+        px, py = x0 + xx / k, y1 - yy / k
+        shade = 1.0 - 0.12 * ((px + 0.1) ** 2 + (py - 0.1) ** 2) / (s * s)
+        tex *= shade
+        # the tag (after shading: printed tags are matte and strongly contrasting)
+        cells_px = max(2, int(round(cam.top_tag_size_m / 8 * k)))
+        timg = tag_image(cam.top_tag_id, cells_px).astype(np.float32)
+        timg = 25.0 + timg * (225.0 - 25.0) / 255.0
+        # scale to the exact physical size
+        size_px = cam.top_tag_size_m * 10 / 8 * k
+        c = to_px(np.array([tx, ty]))
+        A = np.array(
+            [
+                [size_px / timg.shape[1], 0, c[0] - size_px / 2],
+                [0, size_px / timg.shape[0], c[1] - size_px / 2],
+            ]
+        )
+        cv2.warpAffine(timg, A, (tw, th), dst=tex, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_TRANSPARENT)
+        self.top_tex = np.clip(tex, 0, 255).astype(np.uint8)
+        self._tex_k = k
+
+    def _render_base(self) -> np.ndarray:
+        """The base plane as the camera sees it (static): table, base plate, base tag, lighting."""
+        cam = self.cfg.camera
+        k = _BASE_PX_PER_M
+        H = cam.height_above_base_m
+        half_x = (max(cam.cx, self.w - cam.cx) / cam.fx) * H + 0.05
+        half_y = (max(cam.cy, self.h - cam.cy) / cam.fy) * H + 0.05
+        x0, y1 = -half_x, half_y
+        tw, th = int(2 * half_x * k), int(2 * half_y * k)
+
+        def to_px(xy):
+            xy = np.asarray(xy, float)
+            return np.stack([(xy[..., 0] - x0) * k, (y1 - xy[..., 1]) * k], axis=-1)
+
+        tex = np.full((th, tw), 70.0, np.float32)  # table
+        # wood-ish low-frequency texture so the table is not a flat field
+        g = self.rng.normal(0, 1, (th // 40 + 2, tw // 40 + 2)).astype(np.float32)
+        tex += 8 * cv2.resize(g, (tw, th), interpolation=cv2.INTER_CUBIC)
+        base_hex = hexagon_vertices(self.cfg.geometry.base_radius_m + 0.05)
+        cv2.fillPoly(tex, [np.round(to_px(base_hex) * 16).astype(np.int32)], 95.0, cv2.LINE_AA, 4)
+        bx, by = cam.base_tag_xy_m
+        pad = cam.base_tag_size_m * 10 / 8 / 2 + 0.015
+        card = np.array(
+            [[bx - pad, by - pad], [bx + pad, by - pad], [bx + pad, by + pad], [bx - pad, by + pad]]
+        )
+        cv2.fillPoly(tex, [np.round(to_px(card) * 16).astype(np.int32)], 200.0, cv2.LINE_AA, 4)
+        cells_px = max(2, int(round(cam.base_tag_size_m / 8 * k)))
+        timg = tag_image(cam.base_tag_id, cells_px).astype(np.float32)
+        timg = 25.0 + timg * (215.0 - 25.0) / 255.0
+        size_px = cam.base_tag_size_m * 10 / 8 * k
+        c = to_px(np.array([bx, by]))
+        A = np.array(
+            [
+                [size_px / timg.shape[1], 0, c[0] - size_px / 2],
+                [0, size_px / timg.shape[0], c[1] - size_px / 2],
+            ]
+        )
+        cv2.warpAffine(timg, A, (tw, th), dst=tex, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_TRANSPARENT)
+        tex = np.clip(tex, 0, 255).astype(np.uint8)
+        # texture pixel → base plane (z = 0) → image
+        A_tex = np.array([[1 / k, 0, x0], [0, -1 / k, y1], [0, 0, 1]])
+        Hm = self._plane_homography(np.eye(3), np.zeros(3)) @ A_tex
+        img = cv2.warpPerspective(tex, Hm, (self.w, self.h), flags=cv2.INTER_AREA, borderValue=70)
+        # vignetting of the lens
+        yy, xx = np.mgrid[0 : self.h, 0 : self.w].astype(np.float32)
+        r2 = ((xx - cam.cx) / cam.fx) ** 2 + ((yy - cam.cy) / cam.fy) ** 2
+        return np.clip(img * (1.0 - 0.25 * r2), 0, 255).astype(np.uint8)
+
+    def _build_noise(self, n: int) -> None:
+        std = self.cfg.camera.noise_std
+        self._noise = []
+        if std <= 0:
+            return
+        self._pad = 64
+        for _ in range(n):
+            z = self.rng.normal(0.0, std, (self.h + self._pad, self.w + self._pad))
+            self._noise.append(
+                (np.clip(z, 0, 255).round().astype(np.uint8), np.clip(-z, 0, 255).round().astype(np.uint8))
+            )
+
+    # ----- geometry ---------------------------------------------------------------------------
+
+    def _plane_homography(self, R_base_plane: np.ndarray, origin_base: np.ndarray) -> np.ndarray:
+        """Homography from plane coordinates (x, y, 1) to image pixels."""
+        R_cam_base = R_BASE_CAM.T
+        Rc = R_cam_base @ R_base_plane
+        t = R_cam_base @ (np.asarray(origin_base, float) - self.cam_pos)
+        return self.K @ np.column_stack([Rc[:, 0], Rc[:, 1], t])
+
+    def project(self, p_base: np.ndarray) -> np.ndarray:
+        """Pixel (u, v) of base-frame points (..., 3)."""
+        p = (np.asarray(p_base, float) - self.cam_pos) @ R_BASE_CAM  # = R_cam_base @ (p - C)
+        uvw = p @ self.K.T
+        return uvw[..., :2] / uvw[..., 2:3]
+
+    def plate_pose(self, plate_rpy_rad, plate_xyz_m=None) -> tuple[np.ndarray, np.ndarray]:
+        """(R_base_plate, plate centre in the base frame)."""
+        R = rotation(*plate_rpy_rad)
+        c = np.array([0.0, 0.0, self.plate_z0_m]) if plate_xyz_m is None else np.asarray(plate_xyz_m, float)
+        return R, c
+
+    def puck_pixel(self, plate_rpy_rad, puck_xy_m, plate_xyz_m=None) -> np.ndarray:
+        """Where the centre of the puck's rim circle appears (for tests)."""
+        R, c = self.plate_pose(plate_rpy_rad, plate_xyz_m)
+        p = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], self.cfg.camera.puck_above_plate_m])
+        return self.project(p)
+
+    # ----- per frame --------------------------------------------------------------------------
+
+    def render(self, plate_rpy_rad, puck_xy_m, plate_xyz_m=None, puck_visible: bool = True) -> np.ndarray:
+        """One (height, width) uint8 frame for this plate pose and puck position (plate frame)."""
+        R, c = self.plate_pose(plate_rpy_rad, plate_xyz_m)
+        img = self.background.copy()
+        # the texture lives in the tag plane (the mount offset lifts the whole printed surface)
+        origin = c + R[:, 2] * self.cfg.camera.top_tag_above_plate_m
+        k = self._tex_k
+        x0, y1 = self._tex_origin
+        A_tex = np.array([[1 / k, 0, x0], [0, -1 / k, y1], [0, 0, 1]])
+        Hm = self._plane_homography(R, origin) @ A_tex
+        # silhouette of the plate in the image; warp only its bounding box
+        polys = []
+        for poly in self._outline_m:
+            pts3 = origin + np.column_stack([poly, np.zeros(len(poly))]) @ R.T
+            polys.append(self.project(pts3))
+        allp = np.concatenate(polys)
+        u0, v0 = np.floor(allp.min(axis=0)).astype(int) - 1
+        u1, v1 = np.ceil(allp.max(axis=0)).astype(int) + 2
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, self.w), min(v1, self.h)
+        if u1 > u0 and v1 > v0:
+            T = np.array([[1, 0, -u0], [0, 1, -v0], [0, 0, 1]], float)
+            roi = img[v0:v1, u0:u1]
+            warped = cv2.warpPerspective(self.top_tex, T @ Hm, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR)
+            mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
+            cv2.fillPoly(
+                mask, [np.round((p - (u0, v0)) * 16).astype(np.int32) for p in polys], 255, cv2.LINE_8, 4
+            )
+            cv2.copyTo(warped, mask, roi)
+        if puck_visible:
+            self._draw_puck(img, R, c, puck_xy_m)
+        if self._noise:
+            pos, neg = self._noise[int(self.rng.integers(len(self._noise)))]
+            dy, dx = self.rng.integers(0, self._pad, 2)
+            cv2.add(img, pos[dy : dy + self.h, dx : dx + self.w], dst=img)
+            cv2.subtract(img, neg[dy : dy + self.h, dx : dx + self.w], dst=img)
+        return img
+
+    def _draw_puck(self, img: np.ndarray, R: np.ndarray, c: np.ndarray, puck_xy_m) -> None:
+        h = self.cfg.camera.puck_above_plate_m
+        p_rim = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], h])
+        p_floor = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], 0.0])
+        depth = self.cam_pos[2] - p_rim[2]
+        r_px = self.puck_r_m * self.cfg.camera.fx / depth
+        S = 16  # cv2 shift=4: 1/16 px precision
+
+        def circle(center, radius, value):
+            cu, cv_ = np.round(np.asarray(center) * S).astype(int)
+            cv2.circle(img, (int(cu), int(cv_)), int(round(radius * S)), int(value), -1, cv2.LINE_AA, 4)
+
+        # soft contact shadow, offset away from the lamp
+        circle(self.project(p_floor + np.array([0.004, -0.004, 0.0])), r_px * 1.02, 95)
+        uv = self.project(p_rim)
+        circle(uv, r_px, 48)  # dark ring
+        circle(uv, r_px * 0.76, 200)  # the Delrin ball (38 mm of 50 mm)
+        circle(uv + (-0.18 * r_px, -0.18 * r_px), r_px * 0.42, 228)  # its lit cap
+        circle(uv + (-0.25 * r_px, -0.25 * r_px), r_px * 0.15, 245)
+
+
+_CACHE: dict[int, Renderer] = {}
+
+
+def render(truth_like, cfg: Config) -> np.ndarray:
+    """Render a frame for any object with ``plate_rpy_rad`` and ``puck_xy_m`` (a Renderer is cached per cfg)."""
+    r = _CACHE.get(id(cfg))
+    if r is None or r.cfg is not cfg:
+        r = _CACHE[id(cfg)] = Renderer(cfg)
+    xyz = getattr(truth_like, "plate_xyz_m", None)
+    if xyz is None and getattr(truth_like, "plate_z_m", None) is not None:
+        xyz = (0.0, 0.0, float(truth_like.plate_z_m))
+    return r.render(truth_like.plate_rpy_rad, truth_like.puck_xy_m, xyz)

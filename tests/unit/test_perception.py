@@ -1,0 +1,147 @@
+"""The perception pipeline on rendered frames: what it reports against what was rendered."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from services.perception.estimator import Estimator, VelocityFilter
+from services.perception.puck import ray_cast
+from services.perception.tags import PlatePose
+from services.sim.render import Renderer, camera_matrix
+from shared.config import load_config
+from shared.kinematics import rotation
+
+DEG = math.pi / 180
+FPS = 60.0
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    cv2.setNumThreads(1)
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def renderer(cfg):
+    return Renderer(cfg, seed=7)
+
+
+def trajectory(n: int, seed: int = 0):
+    """A plausible run: tilts wandering within ±8°, the puck rolling and bouncing between walls."""
+    rng = np.random.default_rng(seed)
+    rpy = np.zeros(3)
+    xy, v = np.array([0.02, -0.03]), np.array([0.25, -0.18])
+    out = []
+    for _ in range(n):
+        rpy = rpy + rng.normal(0, 0.4 * DEG, 3)
+        rpy[:2] = np.clip(rpy[:2], -8 * DEG, 8 * DEG)
+        rpy[2] = np.clip(rpy[2], -1 * DEG, 1 * DEG)
+        xy = xy + v / FPS
+        for k in range(2):
+            if abs(xy[k]) > 0.15:
+                v[k] = -v[k]
+        out.append((rpy.copy(), xy.copy(), v.copy()))
+    return out
+
+
+def run(est, renderer, traj, t0_ns=1_000_000_000):
+    states = []
+    for i, (rpy, xy, _) in enumerate(traj):
+        img = renderer.render(rpy, xy)
+        states.append(est.process(img, t0_ns + int(i * 1e9 / FPS)))
+    return states
+
+
+def test_tilt_within_half_a_degree_and_puck_within_3_mm(cfg, renderer):
+    est = Estimator(cfg, camera_matrix(cfg))
+    traj = trajectory(90)
+    states = run(est, renderer, traj)
+    assert all(s.plate_valid and s.puck_valid for s in states)
+    tilt_err = np.array([np.degrees(np.array(s.plate_rpy_rad) - rpy) for s, (rpy, _, _) in zip(states, traj)])
+    puck_err = np.array([np.hypot(*(np.array(s.puck_xy_m) - xy)) for s, (_, xy, _) in zip(states, traj)])
+    assert np.abs(tilt_err[:, :2]).mean() < 0.5 and np.abs(tilt_err[:, 2]).mean() < 0.5
+    assert np.percentile(np.abs(tilt_err[:, :2]), 95) < 1.0
+    assert puck_err.mean() < 0.003 and puck_err.max() < 0.008
+    # after the first frame both tags and the puck are tracked in their windows, not the whole frame
+    assert est.tags.full_searches <= 2 and est.puck.full_searches <= 2
+
+
+def test_velocity_follows_the_rolling_puck(cfg, renderer):
+    est = Estimator(cfg, camera_matrix(cfg))
+    v = np.array([0.3, -0.1])
+    traj = [((1 * DEG, -2 * DEG, 0.0), np.array([-0.12, 0.06]) + v * i / FPS, v) for i in range(40)]
+    states = run(est, renderer, traj)
+    assert np.allclose(states[0].puck_vel_mps, 0.0)  # no history, no made-up motion
+    errs = [np.hypot(*(np.array(s.puck_vel_mps) - v)) for s in states[10:]]  # after the filter settled
+    assert np.mean(errs) < 0.03  # m/s, against |v| = 0.32 m/s
+
+
+def test_lost_puck_is_flagged_and_found_again_anywhere(cfg, renderer):
+    est = Estimator(cfg, camera_matrix(cfg))
+    rpy = (2 * DEG, -1 * DEG, 0.0)
+    t = 0
+    s = est.process(renderer.render(rpy, (0.1, 0.1)), t)
+    assert s.puck_valid
+    s = est.process(renderer.render(rpy, (0.1, 0.1), puck_visible=False), t + 16_000_000)
+    assert s.plate_valid and not s.puck_valid
+    # it reappears far from where it was lost: the whole-frame search finds it
+    s = est.process(renderer.render(rpy, (-0.12, -0.05)), t + 32_000_000)
+    assert s.puck_valid and np.hypot(s.puck_xy_m[0] + 0.12, s.puck_xy_m[1] + 0.05) < 0.004
+
+
+def test_hidden_top_tag_is_held_briefly_then_the_plate_is_invalid(cfg, renderer):
+    est = Estimator(cfg, camera_matrix(cfg))
+    rpy = (1 * DEG, 1 * DEG, 0.0)
+    img = renderer.render(rpy, (0.0, 0.0))
+    R, c = renderer.plate_pose(rpy)
+    u, v = renderer.project(c + R @ np.array([*cfg.camera.top_tag_xy_m, 0.0]))
+    covered = img.copy()
+    cv2.rectangle(covered, (int(u) - 60, int(v) - 60), (int(u) + 60, int(v) + 60), 90, -1)  # a hand over the tag
+    hold_ns = int(cfg.perception.tag_hold_s * 1e9)
+    assert est.process(img, 0).plate_valid
+    assert est.process(covered, hold_ns // 2).plate_valid  # within the hold
+    s = est.process(covered, hold_ns * 2)
+    assert not s.plate_valid and not s.puck_valid
+    assert est.process(img, hold_ns * 3).plate_valid
+
+
+def test_frame_without_tags_is_invalid_not_an_error(cfg):
+    est = Estimator(cfg, camera_matrix(cfg))
+    s = est.process(np.full((cfg.camera.height, cfg.camera.width), 128, np.uint8), 5)
+    assert not s.plate_valid and not s.puck_valid and s.capture_stamp_ns == 5
+
+
+def test_distortion_path_gives_the_same_pose_as_the_pinhole_path(cfg, renderer):
+    """With negligible distortion the PnP refinement must agree with the library pose (corner order)."""
+    K = camera_matrix(cfg)
+    img = renderer.render((5 * DEG, -4 * DEG, 0.01), (0.05, 0.0))
+    plain = Estimator(cfg, K).process(img, 0)
+    tiny = Estimator(cfg, K, np.array([1e-9, 0, 0, 0, 0])).process(img, 0)
+    assert np.allclose(plain.plate_rpy_rad, tiny.plate_rpy_rad, atol=0.2 * DEG)
+    assert np.allclose(plain.puck_xy_m, tiny.puck_xy_m, atol=0.001)
+
+
+def test_ray_cast_recovers_a_point_on_a_tilted_plane(cfg):
+    K = camera_matrix(cfg)
+    R_cam_plate = np.diag([1.0, -1.0, -1.0]) @ rotation(0.1, -0.05, 0.2)
+    centre = np.array([0.01, -0.02, 0.6])
+    plate = PlatePose(R_cam_plate, centre, np.eye(3), (0.0, 0.0, 0.0))
+    xy = (0.07, -0.11)
+    p = centre + R_cam_plate @ np.array([xy[0], xy[1], cfg.camera.puck_above_plate_m])
+    uv = (K @ p)[:2] / p[2]
+    assert np.allclose(ray_cast(uv, plate, cfg.camera, K), xy, atol=1e-9)
+
+
+def test_velocity_filter_converges_and_restarts_after_a_gap():
+    f = VelocityFilter(cutoff_hz=8.0, max_gap_s=0.25)
+    t_ns = 0
+    for i in range(60):
+        v = f.update(t_ns, (0.2 * i / 60, -0.1 * i / 60))
+        t_ns += int(1e9 / 60)
+    assert np.allclose(v, (0.2, -0.1), atol=1e-3)
+    assert np.allclose(f.update(t_ns + int(1e9), (0.0, 0.0)), (0.0, 0.0))  # 1 s gap: no fake velocity
+    assert np.allclose(f.update(t_ns + int(1e9), (5.0, 5.0)), (0.0, 0.0))  # a repeated stamp is ignored
