@@ -150,7 +150,14 @@ def unstuff(body: bytes) -> bytes:
     while i < n:
         b = body[i]
         out.append(b)
-        if b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF and i + 1 < n and body[i + 1] == 0xFD:
+        if (
+            b == 0xFD
+            and len(out) >= 3
+            and out[-3] == 0xFF
+            and out[-2] == 0xFF
+            and i + 1 < n
+            and body[i + 1] == 0xFD
+        ):
             i += 1  # drop the stuffing byte
         i += 1
     return bytes(out)
@@ -279,7 +286,9 @@ class IdealServos:
     simulator's Rig replaces it in ``sim serve``.
     """
 
-    def __init__(self, n: int = 6, start_ticks: int = 2048, rate_ticks_per_s: float = 3300.0, clock=time.monotonic):
+    def __init__(
+        self, n: int = 6, start_ticks: int = 2048, rate_ticks_per_s: float = 3300.0, clock=time.monotonic
+    ):
         self.goal = [start_ticks] * n
         self.pos = [float(start_ticks)] * n
         self.torque = [False] * n
@@ -476,7 +485,9 @@ class ServoBusEmulator:
         r = self.backend.read(s.index)
         t = s.table
         t[ADDR_PRESENT_POSITION : ADDR_PRESENT_POSITION + 4] = _u(r.position_ticks, 4)
-        t[ADDR_PRESENT_VELOCITY : ADDR_PRESENT_VELOCITY + 4] = _u(round(r.velocity_rpm / VELOCITY_RPM_PER_UNIT), 4)
+        t[ADDR_PRESENT_VELOCITY : ADDR_PRESENT_VELOCITY + 4] = _u(
+            round(r.velocity_rpm / VELOCITY_RPM_PER_UNIT), 4
+        )
         raw_current = max(-32768, min(32767, round(r.current_ma / CURRENT_MA_PER_UNIT)))
         t[ADDR_PRESENT_CURRENT : ADDR_PRESENT_CURRENT + 2] = _u(raw_current, 2)
         t[ADDR_PRESENT_VOLTAGE : ADDR_PRESENT_VOLTAGE + 2] = _u(round(r.voltage_v * 10), 2)
@@ -592,7 +603,9 @@ class ServoBusEmulator:
         s.reset_ram()
         self._refresh(s)
         # after a reboot the goal equals the present position, so enabling torque does not jump
-        s.table[ADDR_GOAL_POSITION : ADDR_GOAL_POSITION + 4] = s.table[ADDR_PRESENT_POSITION : ADDR_PRESENT_POSITION + 4]
+        s.table[ADDR_GOAL_POSITION : ADDR_GOAL_POSITION + 4] = s.table[
+            ADDR_PRESENT_POSITION : ADDR_PRESENT_POSITION + 4
+        ]
         self.backend.set_goal_ticks(s.index, s.s32(ADDR_GOAL_POSITION))
 
     def _sync_read(self, p: bytes) -> bytes:

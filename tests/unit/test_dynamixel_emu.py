@@ -75,7 +75,9 @@ def test_ping_read_write_and_unsigned_readback():
     assert st.dxl_id == 4 and st.params[0] == 0 and int.from_bytes(st.params[1:3], "little") == 1020
     # extended mode needs torque off, then a negative goal reads back as its unsigned 32-bit form
     emu.receive(dx.build_packet(4, dx.INST_WRITE, bytes([11, 0, 4])))
-    emu.receive(dx.build_packet(4, dx.INST_WRITE, bytes([116, 0]) + (-3000).to_bytes(4, "little", signed=True)))
+    emu.receive(
+        dx.build_packet(4, dx.INST_WRITE, bytes([116, 0]) + (-3000).to_bytes(4, "little", signed=True))
+    )
     (st,) = _status(emu.receive(dx.build_packet(4, dx.INST_READ, bytes([116, 0, 4, 0]))))
     assert st.params[0] == 0 and int.from_bytes(st.params[1:], "little") == (-3000) & 0xFFFFFFFF
     assert emu.goal_ticks()[3] == -3000
@@ -83,12 +85,17 @@ def test_ping_read_write_and_unsigned_readback():
 
 def test_access_rules_are_enforced_like_a_servo():
     emu = _emu()
-    w = lambda addr, data: _status(emu.receive(dx.build_packet(1, dx.INST_WRITE, bytes([addr, 0]) + data)))[0]
+
+    def w(addr, data):
+        return _status(emu.receive(dx.build_packet(1, dx.INST_WRITE, bytes([addr, 0]) + data)))[0]
+
     assert w(dx.ADDR_PRESENT_POSITION, bytes(4)).params[0] == dx.ERR_ACCESS  # read-only
     assert w(dx.ADDR_OPERATING_MODE, bytes([7])).params[0] == dx.ERR_DATA_RANGE  # no mode 7
     assert w(dx.ADDR_TORQUE_ENABLE, bytes([1])).params[0] == 0
     assert w(dx.ADDR_OPERATING_MODE, bytes([4])).params[0] == dx.ERR_ACCESS  # EEPROM with torque on
-    assert w(dx.ADDR_GOAL_POSITION, (5000).to_bytes(4, "little")).params[0] == dx.ERR_DATA_LIMIT  # mode 3: 0..4095
+    assert (
+        w(dx.ADDR_GOAL_POSITION, (5000).to_bytes(4, "little")).params[0] == dx.ERR_DATA_LIMIT
+    )  # mode 3: 0..4095
     (st,) = _status(emu.receive(dx.build_packet(1, dx.INST_READ, bytes([200, 0, 100, 0]))))
     assert st.params[0] == dx.ERR_ACCESS
     (st,) = _status(emu.receive(dx.build_packet(1, 0x42)))  # unknown instruction
@@ -110,10 +117,14 @@ def test_bad_crc_addressed_to_a_servo_gets_a_crc_error_and_broadcast_gets_silenc
 
 def test_sync_write_and_sync_read_cover_all_six_in_order():
     emu = _emu()
-    params = bytes([116, 0, 4, 0]) + b"".join(bytes([i]) + (2000 + i).to_bytes(4, "little") for i in range(1, 7))
+    params = bytes([116, 0, 4, 0]) + b"".join(
+        bytes([i]) + (2000 + i).to_bytes(4, "little") for i in range(1, 7)
+    )
     assert emu.receive(dx.build_packet(dx.BROADCAST_ID, dx.INST_SYNC_WRITE, params)) == b""
     assert emu.goal_ticks() == tuple(2000 + i for i in range(1, 7))
-    out = _status(emu.receive(dx.build_packet(dx.BROADCAST_ID, dx.INST_SYNC_READ, bytes([116, 0, 4, 0, 6, 2, 9, 1]))))
+    out = _status(
+        emu.receive(dx.build_packet(dx.BROADCAST_ID, dx.INST_SYNC_READ, bytes([116, 0, 4, 0, 6, 2, 9, 1])))
+    )
     assert [p.dxl_id for p in out] == [6, 2, 1]  # in request order; the absent ID 9 stays silent
     assert [int.from_bytes(p.params[1:], "little") for p in out] == [2006, 2002, 2001]
 
@@ -137,7 +148,9 @@ def test_hardware_error_latches_turns_torque_off_and_needs_a_reboot():
 
 def test_status_return_level_zero_silences_everything_but_ping():
     emu = _emu()
-    _status(emu.receive(dx.build_packet(5, dx.INST_WRITE, bytes([68, 0, 0]))))  # the reply to this still comes
+    _status(
+        emu.receive(dx.build_packet(5, dx.INST_WRITE, bytes([68, 0, 0])))
+    )  # the reply to this still comes
     assert emu.receive(dx.build_packet(5, dx.INST_READ, bytes([132, 0, 4, 0]))) == b""
     assert len(_status(emu.receive(dx.build_packet(5, dx.INST_PING)))) == 1
 

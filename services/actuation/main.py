@@ -1,0 +1,326 @@
+"""The actuation service: commands from the bus → CommandChain → servo goals, with safety on its own thread.
+
+Zenoh callbacks only hand over (latest command, latest state, a queue of
+faults, an Event to wake the loop); everything else happens in ``Actuation.run``
+on the caller's thread. Torque goes off on every exit path — stop request,
+signal, exception — for every servo, each tried even if another fails.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from services.actuation.chain import CommandChain
+from services.actuation.safety import Decision, Mode, Safety, hw_error_summary, slew
+from services.actuation.servo_bus import MODE_EXTENDED_POSITION, ServoBus, ServoBusError, ServoReadings
+from shared import schemas
+from shared.config import Config
+
+log = logging.getLogger("softstewart.actuation")
+
+LOOP_PERIOD_S = 0.005  # wake-up period when no command arrives: hold ramp, faults, telemetry
+HOLD_REWRITE_S = 0.5  # a level plate's goals are re-sent this often (a rebooted servo forgets them)
+BUS_FAILURES_TO_FAULT = 5  # consecutive bus failures before the service gives the servos up
+
+
+class Actuation:
+    """One actuation service instance over a ``ServoBus`` and an open zenoh session.
+
+    ``run(stop)`` blocks until ``stop`` is set; ``counters`` tells what happened
+    (goal writes, holds, faults, dropped payloads) for logs and tests.
+    """
+
+    def __init__(
+        self, cfg: Config, bus: ServoBus, session, rig: str, clock: Callable[[], float] = time.monotonic
+    ):
+        from shared.bus import Publisher, Subscriber, declare_alive
+
+        self.cfg = cfg
+        self.act = cfg.actuation
+        self.bus = bus
+        self.clock = clock
+        self.chain = CommandChain(cfg.actuation, cfg.geometry)
+        self.safety = Safety(cfg.actuation)
+        self.counters = {
+            "goal_writes": 0,
+            "commands": 0,
+            "holds": 0,
+            "faults": 0,
+            "bus_errors": 0,
+            "telemetry": 0,
+        }
+        self.goal_ticks: tuple[int, ...] = ()
+        self.torque_on = False
+        self._wake = threading.Event()
+        self._faults: queue.Queue[schemas.Fault] = queue.Queue(maxsize=100)
+        self._mode = Mode.HOLD
+        self._last_cmd_key: tuple | None = None
+        self._last_cmd_t: float | None = None
+        self._last_write_t = -1e9
+        self._bus_failures = 0
+        self._alert_times: dict[str, float] = {}
+
+        self.sub_command = Subscriber(session, "command", rig, on_msg=lambda m: self._wake.set())
+        self.sub_state = Subscriber(session, "state", rig)
+        self.sub_fault = Subscriber(session, "fault", rig, on_msg=self._on_fault)
+        self.pub_telemetry = Publisher(session, "telemetry", rig)
+        self.pub_alert = Publisher(session, "alert", rig)
+        self.token = declare_alive(session, rig, "actuation")
+
+    def _on_fault(self, f: schemas.Fault) -> None:
+        try:
+            self._faults.put_nowait(f)
+        except queue.Full:
+            pass
+        self._wake.set()
+
+    # -- bus side -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Ping, extended position mode, level goals, torque on. Raises ServoBusError."""
+        models = self.bus.ping_all()
+        log.info("servos %s answer (models %s)", list(models), sorted(set(models.values())))
+        self.bus.setup(MODE_EXTENDED_POSITION, self.act.profile_velocity)
+        self._write(self.chain.hold_level(), self.clock())
+        errors = self.bus.set_torque(True)
+        if errors:
+            raise ServoBusError("torque on failed: " + "; ".join(errors))
+        self.torque_on = True
+
+    def shutdown(self) -> list[str]:
+        """Torque off every servo (each tried); returns the errors."""
+        errors = self.bus.set_torque(False)
+        self.torque_on = False
+        for e in errors:
+            log.error("torque off failed: %s", e)
+        return errors
+
+    def _write(self, ticks: np.ndarray, now: float) -> None:
+        goals = tuple(int(t) for t in ticks)
+        try:
+            self.bus.write_goals(goals)
+        except ServoBusError as e:
+            self._bus_failed(f"goal write failed: {e}", now)
+            return
+        self.goal_ticks = goals
+        self._last_write_t = now
+        self.counters["goal_writes"] += 1
+
+    def _bus_failed(self, what: str, now: float) -> None:
+        self.counters["bus_errors"] += 1
+        self._bus_failures += 1
+        self.alert("error", what, now, key="bus")
+        if self._bus_failures >= BUS_FAILURES_TO_FAULT and not self.safety.faulted:
+            self._enter_fault(f"servo bus failing: {what}", now)
+
+    def _enter_fault(self, reason: str, now: float) -> None:
+        self.safety.latch(reason)
+        self.counters["faults"] += 1
+        errors = self.shutdown()
+        extra = f" (torque off failed: {'; '.join(errors)})" if errors else ""
+        self.alert("error", f"torque off on all servos: {reason}{extra}", now, key="fault", min_gap_s=0.0)
+
+    def alert(self, level: str, message: str, now: float, key: str = "", min_gap_s: float = 1.0) -> None:
+        """Publish an Alert (and log it); the same ``key`` at most once per ``min_gap_s``."""
+        k = key or message
+        if now - self._alert_times.get(k, -1e9) < min_gap_s:
+            return
+        self._alert_times[k] = now
+        getattr(log, {"info": "info", "warning": "warning"}.get(level, "error"))(message)
+        self.pub_alert.put(schemas.Alert(source="actuation", level=level, message=message))
+
+    # -- faults from the bus -------------------------------------------------------------------
+
+    def _apply_fault(self, f: schemas.Fault, now: float) -> None:
+        if f.kind == "buckle":
+            ids = f.servo_ids or self.act.buckle_servo_ids
+            try:
+                self.chain.set_buckle(ids)
+            except ValueError as e:
+                self.alert("warning", f"buckle fault ignored: {e}", now)
+                return
+            self.alert("info", f"buckle: neutral offsets on servos {list(ids)}", now, min_gap_s=0.0)
+            self._last_write_t = -1e9  # a held plate gets the new neutrals now
+        elif f.kind == "clear":
+            self.chain.clear_offsets()
+            self._last_write_t = -1e9
+            if self.safety.faulted:
+                self._recover(now)
+            else:
+                self.alert("info", "clear: neutral offsets removed", now, min_gap_s=0.0)
+        # break and servo_error are the sim's (the plant changes; actuation sees the consequences)
+
+    def _recover(self, now: float) -> None:
+        """After a fault: reboot the servos in error, set them up again, level goals, torque on."""
+        try:
+            readings = self.bus.read()
+            for i, e in zip(readings.ids, readings.hw_error, strict=True):
+                if e:
+                    self.bus.reboot(i)
+            time.sleep(0.05)  # a servo needs a moment after a reboot before it answers
+            self.bus.setup(MODE_EXTENDED_POSITION, self.act.profile_velocity)
+            readings = self.bus.read()
+            if readings.any_error:
+                raise ServoBusError(hw_error_summary(readings.ids, readings.hw_error))
+            self._write(self.chain.hold_level(), now)
+            errors = self.bus.set_torque(True)
+            if errors:
+                raise ServoBusError("; ".join(errors))
+        except ServoBusError as e:
+            self.shutdown()
+            self.alert("error", f"clear failed, servos stay off: {e}", now, key="fault", min_gap_s=0.0)
+            return
+        self.torque_on = True
+        self.safety.clear()
+        self._bus_failures = 0
+        self._mode = Mode.HOLD
+        self.alert(
+            "info",
+            "fault cleared: servos rebooted, torque on, holding level",
+            now,
+            key="fault",
+            min_gap_s=0.0,
+        )
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def _telemetry(self, now: float, decision: Decision) -> None:
+        try:
+            r: ServoReadings = self.bus.read()
+        except ServoBusError as e:
+            self._bus_failed(f"telemetry read failed: {e}", now)
+            return
+        self._bus_failures = 0
+        if r.any_error and self.safety.observe_hw_error(r.ids, r.hw_error):
+            self._enter_fault(self.safety.fault_reason, now)
+        self.counters["telemetry"] += 1
+        self.pub_telemetry.put(
+            schemas.ServoTelemetry(
+                ids=r.ids,
+                position_ticks=r.position_ticks,
+                goal_ticks=self.goal_ticks,
+                current_ma=r.current_ma,
+                temperature_c=r.temperature_c,
+                hw_error=r.hw_error,
+                torque_on=all(r.torque_on),
+                holding_level=self._mode is not Mode.TRACK,
+            )
+        )
+
+    def step(self, now: float) -> Decision:
+        """One pass of the control loop: faults, safety decision, goal write if due."""
+        while True:
+            try:
+                self._apply_fault(self._faults.get_nowait(), now)
+            except queue.Empty:
+                break
+        state = self.sub_state.latest()
+        self.safety.observe_state(None if state is None else state.valid, self.sub_state.age_s(), now)
+        cmd = self.sub_command.latest()
+        key = None if cmd is None else (cmd.seq, cmd.stamp_ns, cmd.source)
+        fresh = cmd is not None and key != self._last_cmd_key
+        decision = self.safety.decide(now, self.sub_command.age_s())
+        if decision.mode is not self._mode:
+            self._transition(decision, now)
+        if decision.mode is Mode.TRACK and fresh:
+            dt = self.act.command_timeout_s if self._last_cmd_t is None else now - self._last_cmd_t
+            dt = min(max(dt, 1e-3), self.act.command_timeout_s)
+            self._last_cmd_key, self._last_cmd_t = key, now
+            self.counters["commands"] += 1
+            self._write(self.chain.command_to_ticks(cmd.action, dt), now)
+        elif decision.mode is Mode.HOLD:
+            self._last_cmd_key = key  # a stale command never replays once commands resume
+            self._hold_step(now)
+        return decision
+
+    def _transition(self, decision: Decision, now: float) -> None:
+        prev, self._mode = self._mode, decision.mode
+        if decision.mode is Mode.HOLD:
+            self.counters["holds"] += 1
+            self.chain.prev_action[:] = 0.0  # smoothing restarts from level
+            self._hold_t = now
+            if prev is Mode.TRACK:
+                self.alert("warning", f"holding level: {decision.reason}", now, key="hold")
+        elif decision.mode is Mode.TRACK:
+            self._last_cmd_t = None
+            if prev is Mode.HOLD and self.counters["commands"]:
+                self.alert("info", "commands resumed", now, key="resume")
+
+    def _hold_step(self, now: float) -> None:
+        """Ramp the tilt to level within the rate limit; once level, re-send level goals now and then."""
+        level = not np.any(self.chain.tilt_rad)
+        if level and now - self._last_write_t < HOLD_REWRITE_S:
+            return
+        dt = min(max(now - getattr(self, "_hold_t", now), 0.0), 0.05)
+        self._hold_t = now
+        tilt = slew(self.chain.tilt_rad, np.zeros(2), self.act.tilt_rate_max_rad_s * max(dt, LOOP_PERIOD_S))
+        self.chain.tilt_rad = tilt
+        self._write(self.chain.tilt_to_ticks(*tilt), now)
+
+    def run(self, stop: threading.Event) -> None:
+        period_tel = 1.0 / self.act.telemetry_hz
+        next_tel = self.clock()
+        decision = Decision(Mode.HOLD)
+        while not stop.is_set():
+            now = self.clock()
+            timeout = max(0.0, min(LOOP_PERIOD_S, next_tel - now))
+            if self._wake.wait(timeout):
+                self._wake.clear()
+            now = self.clock()
+            decision = self.step(now)
+            if now >= next_tel:
+                next_tel = max(next_tel + period_tel, now)
+                self._telemetry(now, decision)
+
+    def close(self) -> None:
+        for x in (self.sub_command, self.sub_state, self.sub_fault, self.pub_telemetry, self.pub_alert):
+            x.close()
+        try:
+            self.token.undeclare()
+        except Exception:
+            pass
+
+
+def serve(
+    cfg: Config, port: str, connect: list[str], rig: str, stop: threading.Event, bus_factory=None
+) -> int:
+    """Open the bus and the session, run until ``stop``, torque off on every path. Returns an exit code.
+
+    Raises ``ServoBusError`` or ``BusError`` for problems found before the servos are powered
+    (the CLI turns them into one-line errors with exit code 2).
+    """
+    from services.actuation.servo_bus import DynamixelServoBus
+    from shared.bus import open_session
+
+    make_bus = bus_factory or (
+        lambda: DynamixelServoBus(port, cfg.actuation.baud, [s.id for s in cfg.actuation.servos])
+    )
+    bus = make_bus()
+    service = None
+    try:
+        session = open_session(connect=connect)
+        with session:
+            service = Actuation(cfg, bus, session, rig)
+            try:
+                service.start()
+                log.info("actuation on %s: torque on, holding level until commands arrive", port)
+                service.run(stop)
+            finally:
+                errors = service.shutdown()
+                log.info(
+                    "actuation stopped: torque off%s; counters %s",
+                    " (with errors)" if errors else "",
+                    service.counters,
+                )
+                service.close()
+            return 1 if errors else 0
+    finally:
+        if service is None:  # never got as far as powering the servos, but be sure
+            bus.set_torque(False)
+        bus.close()

@@ -1,0 +1,327 @@
+"""The servo bus behind a small interface: the real dynamixel-sdk implementation and an in-memory fake.
+
+``ServoBus`` is what the actuation service needs of six position-controlled
+servos: set up (extended position mode, profile), torque on/off (every servo
+tried, errors collected, never stopping at the first), sync-write goals,
+sync-read telemetry, reboot. ``DynamixelServoBus`` drives real XM430s (or the
+simulator's emulator on a pty) through dynamixel-sdk; ``FakeServoBus`` keeps
+everything in memory for unit tests, with failure injection.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+# XM430-W350-T control table (see services/sim/dynamixel_emu.py for the emulated side)
+ADDR_OPERATING_MODE = 11
+ADDR_TORQUE_ENABLE = 64
+ADDR_HW_ERROR = 70
+ADDR_PROFILE_ACCELERATION = 108
+ADDR_PROFILE_VELOCITY = 112
+ADDR_GOAL_POSITION = 116
+ADDR_PRESENT_CURRENT = 126
+ADDR_PRESENT_POSITION = 132
+ADDR_PRESENT_TEMPERATURE = 146
+MODE_EXTENDED_POSITION = 4
+CURRENT_MA_PER_UNIT = 2.69
+XM430_MODEL = 1020
+
+
+class ServoBusError(RuntimeError):
+    """The bus or a servo on it failed (port missing, no reply, servo error)."""
+
+
+@dataclass(frozen=True)
+class ServoReadings:
+    """One sync-read of every servo, in bus order."""
+
+    ids: tuple[int, ...]
+    position_ticks: tuple[int, ...]
+    current_ma: tuple[float, ...]
+    temperature_c: tuple[int, ...]
+    hw_error: tuple[int, ...]
+    torque_on: tuple[bool, ...]
+
+    @property
+    def any_error(self) -> bool:
+        return any(self.hw_error)
+
+
+def _signed(value: int, nbytes: int) -> int:
+    bits = 8 * nbytes
+    value &= (1 << bits) - 1
+    return value - (1 << bits) if value >> (bits - 1) else value
+
+
+class ServoBus(ABC):
+    """Six servos on one bus, addressed by ``ids`` (bus order = strut order)."""
+
+    ids: tuple[int, ...]
+
+    @abstractmethod
+    def ping_all(self) -> dict[int, int]:
+        """Model number per ID; raises ``ServoBusError`` naming every servo that does not answer."""
+
+    @abstractmethod
+    def setup(self, operating_mode: int = MODE_EXTENDED_POSITION, profile_velocity: int = 0) -> None:
+        """Torque off, then operating mode and motion profile on every servo."""
+
+    @abstractmethod
+    def _torque_one(self, dxl_id: int, on: bool) -> None: ...
+
+    def set_torque(self, on: bool, ids: Sequence[int] | None = None) -> list[str]:
+        """Torque on/off for every servo, each tried even if another fails; returns the errors."""
+        errors = []
+        for dxl_id in self.ids if ids is None else ids:
+            for attempt in range(2):  # one retry: a lost reply must not leave a servo powered
+                try:
+                    self._torque_one(dxl_id, on)
+                    break
+                except Exception as e:
+                    if attempt == 1:
+                        errors.append(f"servo {dxl_id}: {e}")
+        return errors
+
+    @abstractmethod
+    def write_goals(self, ticks: Sequence[int]) -> None:
+        """Goal positions (ticks, signed) for all servos in one sync write."""
+
+    @abstractmethod
+    def read(self) -> ServoReadings:
+        """Position, current, temperature, hardware error and torque state of every servo."""
+
+    @abstractmethod
+    def reboot(self, dxl_id: int) -> None:
+        """Reboot one servo (the only way to clear a hardware error); torque is off afterwards."""
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _io(method):
+    """Serial-level failures (a vanished port, a hung-up pty) become ServoBusError.
+
+    The SDK marks the port busy during a transaction and never unmarks it if the
+    serial read raises, which would fail every later call: reset it here.
+    """
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kw):
+        try:
+            return method(self, *args, **kw)
+        except OSError as e:  # pyserial's SerialException is an OSError
+            self._port.is_using = False
+            raise ServoBusError(f"{self.port_name}: {e}") from None
+
+    return wrapper
+
+
+class DynamixelServoBus(ServoBus):
+    """XM430-W350-T servos (Protocol 2.0) through dynamixel-sdk on a serial port or pty."""
+
+    def __init__(self, port: str, baud: int = 1_000_000, ids: Sequence[int] = (1, 2, 3, 4, 5, 6)):
+        from dynamixel_sdk import GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
+
+        if not port:
+            raise ServoBusError("no serial port given (--port PATH or actuation.port in the config)")
+        if not os.path.exists(port):
+            raise ServoBusError(
+                f"serial port {port} does not exist (is the servo bus plugged in / the sim serving?)"
+            )
+        self.ids = tuple(int(i) for i in ids)
+        self.port_name = port
+        self._port = PortHandler(port)
+        self._ph = PacketHandler(2.0)
+        try:
+            opened = self._port.openPort()
+        except Exception as e:  # pyserial raises SerialException/OSError with errno text
+            raise ServoBusError(f"cannot open serial port {port}: {e}") from None
+        if not opened or not self._port.setBaudRate(baud):
+            self._safe_close()
+            raise ServoBusError(f"cannot open serial port {port} at {baud} baud")
+        self._sw = GroupSyncWrite(self._port, self._ph, ADDR_GOAL_POSITION, 4)
+        # two contiguous blocks: torque enable .. hardware error, and present current .. temperature
+        self._sr_state = GroupSyncRead(
+            self._port, self._ph, ADDR_TORQUE_ENABLE, ADDR_HW_ERROR - ADDR_TORQUE_ENABLE + 1
+        )
+        self._sr_motion = GroupSyncRead(
+            self._port, self._ph, ADDR_PRESENT_CURRENT, ADDR_PRESENT_TEMPERATURE - ADDR_PRESENT_CURRENT + 1
+        )
+        for i in self.ids:
+            self._sr_state.addParam(i)
+            self._sr_motion.addParam(i)
+
+    def _check(self, what: str, dxl_id: int, result: int, error: int = 0) -> None:
+        from dynamixel_sdk import COMM_SUCCESS
+
+        if result != COMM_SUCCESS:
+            raise ServoBusError(f"{what} servo {dxl_id}: {self._ph.getTxRxResult(result)}")
+        if error & 0x7F:  # the alert bit alone is reported through read(), not as a failure here
+            raise ServoBusError(f"{what} servo {dxl_id}: {self._ph.getRxPacketError(error)}")
+
+    @_io
+    def ping_all(self) -> dict[int, int]:
+        models, missing = {}, []
+        for i in self.ids:
+            model, result, _ = self._ph.ping(self._port, i)
+            if result == 0:
+                models[i] = model
+            else:
+                missing.append(i)
+        if missing:
+            raise ServoBusError(
+                f"servo(s) {', '.join(map(str, missing))} do not answer on {self.port_name} "
+                "(wrong port, baud or IDs, or no power)"
+            )
+        return models
+
+    @_io
+    def setup(self, operating_mode: int = MODE_EXTENDED_POSITION, profile_velocity: int = 0) -> None:
+        errors = self.set_torque(False)
+        if errors:
+            raise ServoBusError("; ".join(errors))
+        for i in self.ids:
+            self._check(
+                "operating mode",
+                i,
+                *self._ph.write1ByteTxRx(self._port, i, ADDR_OPERATING_MODE, operating_mode),
+            )
+            self._check(
+                "profile velocity",
+                i,
+                *self._ph.write4ByteTxRx(self._port, i, ADDR_PROFILE_VELOCITY, profile_velocity),
+            )
+
+    @_io
+    def _torque_one(self, dxl_id: int, on: bool) -> None:
+        self._check(
+            "torque", dxl_id, *self._ph.write1ByteTxRx(self._port, dxl_id, ADDR_TORQUE_ENABLE, int(on))
+        )
+
+    @_io
+    def write_goals(self, ticks: Sequence[int]) -> None:
+        if len(ticks) != len(self.ids):
+            raise ValueError(f"need {len(self.ids)} goals, got {len(ticks)}")
+        self._sw.clearParam()
+        for i, t in zip(self.ids, ticks, strict=True):
+            self._sw.addParam(i, list((int(t) & 0xFFFFFFFF).to_bytes(4, "little")))
+        result = self._sw.txPacket()
+        if result != 0:
+            raise ServoBusError(f"sync write of goals: {self._ph.getTxRxResult(result)}")
+
+    @_io
+    def read(self) -> ServoReadings:
+        for what, group in (("state", self._sr_state), ("motion", self._sr_motion)):
+            result = group.txRxPacket()
+            if result != 0:
+                raise ServoBusError(f"sync read ({what}): {self._ph.getTxRxResult(result)}")
+        s, m = self._sr_state, self._sr_motion
+        return ServoReadings(
+            ids=self.ids,
+            position_ticks=tuple(_signed(m.getData(i, ADDR_PRESENT_POSITION, 4), 4) for i in self.ids),
+            current_ma=tuple(
+                round(_signed(m.getData(i, ADDR_PRESENT_CURRENT, 2), 2) * CURRENT_MA_PER_UNIT, 1)
+                for i in self.ids
+            ),
+            temperature_c=tuple(int(m.getData(i, ADDR_PRESENT_TEMPERATURE, 1)) for i in self.ids),
+            hw_error=tuple(int(s.getData(i, ADDR_HW_ERROR, 1)) for i in self.ids),
+            torque_on=tuple(bool(s.getData(i, ADDR_TORQUE_ENABLE, 1)) for i in self.ids),
+        )
+
+    @_io
+    def reboot(self, dxl_id: int) -> None:
+        self._check("reboot", dxl_id, *self._ph.reboot(self._port, dxl_id))
+
+    def _safe_close(self) -> None:
+        try:
+            if self._port.is_open:
+                self._port.closePort()
+        except Exception:
+            pass
+
+    def close(self) -> None:
+        self._safe_close()
+
+
+class FakeServoBus(ServoBus):
+    """Six servos in memory: goals become positions at once. For unit tests of the service logic.
+
+    ``fail_torque_ids``: servos whose torque writes raise (to test that the
+    others still switch off); ``hw_error``: set entries to raise a servo error.
+    """
+
+    def __init__(self, ids: Sequence[int] = (1, 2, 3, 4, 5, 6), start_ticks: int = 2048):
+        self.ids = tuple(ids)
+        n = len(self.ids)
+        self.goals = [start_ticks] * n
+        self.torque = [False] * n
+        self.hw_error = [0] * n
+        self.mode = [3] * n
+        self.fail_torque_ids: set[int] = set()
+        self.writes: list[tuple[int, ...]] = []
+        self.reboots: list[int] = []
+        self.closed = False
+
+    def _idx(self, dxl_id: int) -> int:
+        try:
+            return self.ids.index(dxl_id)
+        except ValueError:
+            raise ServoBusError(f"no servo {dxl_id}") from None
+
+    def ping_all(self) -> dict[int, int]:
+        return {i: XM430_MODEL for i in self.ids}
+
+    def setup(self, operating_mode: int = MODE_EXTENDED_POSITION, profile_velocity: int = 0) -> None:
+        errors = self.set_torque(False)
+        if errors:
+            raise ServoBusError("; ".join(errors))
+        self.mode = [operating_mode] * len(self.ids)
+
+    def _torque_one(self, dxl_id: int, on: bool) -> None:
+        if dxl_id in self.fail_torque_ids:
+            raise ServoBusError(f"torque servo {dxl_id}: no status packet")
+        k = self._idx(dxl_id)
+        if on and self.hw_error[k]:
+            raise ServoBusError(f"torque servo {dxl_id}: hardware error, reboot first")
+        self.torque[k] = on
+
+    def write_goals(self, ticks: Sequence[int]) -> None:
+        if len(ticks) != len(self.ids):
+            raise ValueError(f"need {len(self.ids)} goals, got {len(ticks)}")
+        self.writes.append(tuple(int(t) for t in ticks))
+        self.goals = [int(t) for t in ticks]
+
+    def read(self) -> ServoReadings:
+        return ServoReadings(
+            ids=self.ids,
+            position_ticks=tuple(self.goals),
+            current_ma=tuple(0.0 for _ in self.ids),
+            temperature_c=tuple(30 for _ in self.ids),
+            hw_error=tuple(self.hw_error),
+            torque_on=tuple(self.torque),
+        )
+
+    def inject_error(self, dxl_id: int, bits: int) -> None:
+        """A hardware error as a real servo raises it: latched, and its torque goes off."""
+        k = self._idx(dxl_id)
+        self.hw_error[k] |= bits
+        self.torque[k] = False
+
+    def reboot(self, dxl_id: int) -> None:
+        k = self._idx(dxl_id)
+        self.reboots.append(dxl_id)
+        self.hw_error[k] = 0
+        self.torque[k] = False
+
+    def close(self) -> None:
+        self.closed = True

@@ -1,0 +1,351 @@
+"""`softstewart sim serve`: the simulated rig in real time, as the lab rig looks to the other services.
+
+The physics (``services.sim.physics.Rig``) runs on this process's main thread,
+in real time (or ``--real-time-factor`` times it; 0: as fast as possible,
+services then follow the published clock). Around it:
+
+- servos: six XM430s emulated on a pseudo-terminal (``dynamixel_emu``), their
+  goals, torque and errors wired to the Rig; ``--servo-link PATH`` names it;
+- camera: frames rendered from the truth at ``camera.fps`` of sim time;
+- SimTruth and Clock on the bus; faults (``break``, ``servo_error``) and
+  evaluation releases from the bus applied between physics steps.
+
+Sim time is published as wall-clock-like nanoseconds (the start's wall time
+plus the simulated seconds), so at a real-time factor of 1 a service on the
+wall clock and one following the sim clock agree.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Optional
+
+from services.sim.dynamixel_emu import PtyLink, ServoBusEmulator, ServoReading
+from shared import schemas
+from shared.config import Config
+
+log = logging.getLogger("softstewart.sim")
+
+CLOCK_HZ = 200.0  # Clock messages per simulated second
+TRUTH_HZ = 100.0  # SimTruth messages per simulated second
+HW_OVERLOAD = 1 << 5  # default bits of a servo_error fault that names none
+
+
+class RigServos:
+    """The emulator's ``ServoBackend`` over the Rig; every Rig call holds ``lock`` (the physics steps under it)."""
+
+    def __init__(self, rig, lock: threading.Lock):
+        self.rig = rig
+        self.lock = lock
+
+    def set_goal_ticks(self, i: int, ticks: int) -> None:
+        import numpy as np
+
+        with self.lock:
+            goals = np.array(self.rig.goal_ticks, dtype=np.int64)
+            goals[i] = ticks
+            self.rig.set_goal_ticks(goals)
+
+    def set_torque(self, i: int, on: bool) -> None:
+        with self.lock:
+            self.rig.set_torque(i, on)
+
+    def read(self, i: int) -> ServoReading:
+        with self.lock:
+            return ServoReading(
+                position_ticks=int(self.rig.present_ticks()[i]),
+                current_ma=float(self.rig.present_current_ma()[i]),
+                temperature_c=int(round(float(self.rig.temperature_c()[i]))),
+                hw_error=int(self.rig.hw_error()[i]),
+            )
+
+    def reboot(self, i: int) -> None:
+        with self.lock:
+            self.rig.clear_hw_error(i)
+
+
+class SimServer:
+    """The sim service over an open zenoh session; ``run(stop)`` blocks until ``stop`` is set."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        session,
+        rig_name: str,
+        servo_link: str | None = None,
+        seed: int | None = None,
+        real_time_factor: float | None = None,
+        camera: bool = True,
+        start_xy_m: tuple[float, float] | None = None,
+        clock_hz: float = CLOCK_HZ,
+        truth_hz: float = TRUTH_HZ,
+    ):
+        import numpy as np
+
+        from services.sim.physics import Rig
+        from shared.bus import Publisher, Subscriber, declare_alive
+
+        self.cfg = cfg
+        self.rtf = cfg.sim.real_time_factor if real_time_factor is None else real_time_factor
+        if not self.rtf >= 0:
+            raise ValueError(f"real-time factor must be >= 0, got {self.rtf}")
+        seed = cfg.sim.seed if seed is None else seed
+        self.rig = Rig(cfg, np.random.default_rng(seed))
+        self.rig.place_puck(cfg.sim.start_xy_m if start_xy_m is None else start_xy_m)
+        for i in range(6):
+            self.rig.set_torque(i, False)  # servos power up with torque off
+        self.lock = threading.Lock()
+        self.ids = [s.id for s in cfg.actuation.servos]
+        self.emulator = ServoBusEmulator(RigServos(self.rig, self.lock), self.ids)
+        self.link = PtyLink(self.emulator, link=servo_link)
+        self.epoch_ns = time.time_ns()
+        self.periods = {"clock": 1.0 / clock_hz, "truth": 1.0 / truth_hz}
+        self.renderer = None
+        if camera:
+            from services.sim.render import Renderer
+
+            self.renderer = Renderer(cfg, seed=seed)
+            self.periods["frame"] = 1.0 / cfg.camera.fps
+        self.counters = {
+            "frames": 0,
+            "frames_dropped": 0,
+            "truth": 0,
+            "faults": 0,
+            "releases": 0,
+            "render_ms_max": 0.0,
+        }
+        self._events: queue.Queue = queue.Queue(maxsize=1000)
+        clock = self.now_ns
+        self.pub_clock = Publisher(session, "clock", rig_name, clock=clock)
+        self.pub_truth = Publisher(session, "truth", rig_name, clock=clock)
+        self.pub_frame = Publisher(session, "frame", rig_name, clock=clock) if camera else None
+        self.pub_alert = Publisher(session, "alert", rig_name, clock=clock)
+        self.sub_fault = Subscriber(session, "fault", rig_name, on_msg=self._hand_over)
+        self.sub_release = Subscriber(session, "release", rig_name, on_msg=self._hand_over)
+        self.token = declare_alive(session, rig_name, "sim")
+
+    @property
+    def port(self) -> str:
+        return self.link.port
+
+    def now_ns(self) -> int:
+        return self.epoch_ns + int(round(self.rig.t_s * 1e9))
+
+    def _hand_over(self, msg) -> None:
+        try:
+            self._events.put_nowait(msg)
+        except queue.Full:
+            pass
+
+    # -- events from the bus, applied between physics steps --------------------------------------
+
+    def _apply(self, msg) -> None:
+        if isinstance(msg, schemas.Release):
+            with self.lock:
+                try:
+                    self.rig.place_puck(msg.xy_m)
+                except ValueError as e:
+                    log.warning("release ignored: %s", e)
+                    return
+            self.counters["releases"] += 1
+            return
+        f: schemas.Fault = msg
+        self.counters["faults"] += 1
+        try:
+            if f.kind == "break":
+                with self.lock:
+                    self.rig.inject("break", f.servo_ids or None)
+                log.warning("fault: struts %s broken", list(f.servo_ids) or "default")
+            elif f.kind == "clear":
+                with self.lock:
+                    self.rig.inject("clear")
+                log.warning("fault: struts restored")
+            elif f.kind == "servo_error":
+                if not f.servo_ids:
+                    raise ValueError("servo_error names no servo (servo_ids is empty)")
+                bits = f.error_bits or HW_OVERLOAD
+                for sid in f.servo_ids:
+                    if sid not in self.ids:
+                        raise ValueError(f"no servo with id {sid}; servos are {self.ids}")
+                with self.lock:
+                    for sid in f.servo_ids:
+                        self.rig.set_hw_error(self.ids.index(sid), bits)
+                log.warning("fault: hardware error 0x%02x on servo(s) %s", bits, list(f.servo_ids))
+            else:  # buckle: actuation's (neutral offsets); the physics shows the consequences
+                log.info("fault %s: handled by actuation", f.kind)
+        except ValueError as e:
+            log.warning("fault ignored: %s", e)
+            self.pub_alert.put(schemas.Alert(source="sim", level="warning", message=f"fault ignored: {e}"))
+
+    # -- publishing ---------------------------------------------------------------------------
+
+    def _emit(self, what: str) -> None:
+        if what == "clock":
+            self.pub_clock.put(schemas.Clock(sim_time_ns=self.now_ns()))
+            return
+        with self.lock:
+            truth = self.rig.truth()
+            torque = tuple(bool(x) for x in self.rig.torque_on())
+        if what == "truth":
+            self.counters["truth"] += 1
+            self.pub_truth.put(
+                schemas.SimTruth(
+                    sim_time_ns=self.now_ns(),
+                    puck_xy_m=(float(truth.puck_xy_m[0]), float(truth.puck_xy_m[1])),
+                    puck_vel_mps=(float(truth.puck_vel_mps[0]), float(truth.puck_vel_mps[1])),
+                    plate_rpy_rad=tuple(float(v) for v in truth.plate_rpy_rad),
+                    torque_on=torque,
+                )
+            )
+        elif what == "frame":
+            t0 = time.perf_counter()
+            img = self.renderer.render(
+                truth.plate_rpy_rad, truth.puck_xy_m, (0.0, 0.0, float(truth.plate_z_m))
+            )
+            ms = (time.perf_counter() - t0) * 1e3
+            self.counters["render_ms_max"] = max(self.counters["render_ms_max"], round(ms, 2))
+            self.counters["frames"] += 1
+            h, w = img.shape
+            stamp = self.now_ns()
+            self.pub_frame.put(schemas.Frame(capture_stamp_ns=stamp, width=w, height=h, data=img.tobytes()))
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        rig = self.rig
+        h = rig.h
+        next_t = {k: rig.t_s for k in self.periods}
+        wall0, sim0 = time.monotonic(), rig.t_s
+        while not stop.is_set():
+            while True:
+                try:
+                    self._apply(self._events.get_nowait())
+                except queue.Empty:
+                    break
+            target = float("inf") if self.rtf == 0 else sim0 + (time.monotonic() - wall0) * self.rtf
+            t_event = min(next_t.values())
+            if target < t_event - h / 2:
+                # ahead of the wall clock: sleep until the next event is due (bounded, so stop is seen)
+                stop.wait(min(0.01, (t_event - target) / self.rtf))
+                continue
+            dt = t_event - rig.t_s
+            if dt > h / 2:
+                with self.lock:
+                    rig.step(dt)
+            now = rig.t_s
+            for what, t in next_t.items():
+                if t <= now + h / 2:
+                    period = self.periods[what]
+                    behind = int((target - t) / period) if self.rtf and target != float("inf") else 0
+                    if what == "frame" and behind >= 1:
+                        # rendering fell behind real time: skip to the newest frame instead of a backlog
+                        self.counters["frames_dropped"] += behind
+                        next_t[what] = t + (behind + 1) * period
+                    else:
+                        next_t[what] = t + period
+                    self._emit(what)
+            if self.rtf == 0:
+                time.sleep(0)  # let the emulator thread at the Rig between steps
+
+    def close(self) -> None:
+        self.link.close()
+        for x in (
+            self.sub_fault,
+            self.sub_release,
+            self.pub_clock,
+            self.pub_truth,
+            self.pub_alert,
+            self.pub_frame,
+        ):
+            if x is not None:
+                x.close()
+        try:
+            self.token.undeclare()
+        except Exception:
+            pass
+
+
+def serve(
+    cfg: Config,
+    connect: list[str],
+    rig_name: str,
+    stop: threading.Event,
+    **options,
+) -> dict:
+    """Run the sim service until ``stop``; returns its counters. Raises BusError / PtyLinkError / ValueError."""
+    from shared.bus import open_session
+
+    session = open_session(connect=connect)
+    with session:
+        server = SimServer(cfg, session, rig_name, **options)
+        try:
+            log.warning("sim serving six servos on %s (real-time factor %g)", server.port, server.rtf)
+            server.run(stop)
+        finally:
+            server.close()
+        return server.counters
+
+
+def add_serve_command(sim_app) -> None:
+    """Add `serve` to the `sim` sub-app (called from services/sim/cli.py)."""
+    import typer
+
+    @sim_app.command("serve")
+    def serve_cmd(
+        config: Optional[str] = typer.Option(None, help="TOML config file"),
+        preset: str = typer.Option("center", help="config preset (center, arbitrary, cpu)"),
+        connect: list[str] = typer.Option(
+            [], help="zenoh router endpoint(s); default: the config's bus.connect"
+        ),
+        rig: str = typer.Option("", help="rig namespace; default: the config's bus.rig"),
+        servo_link: Optional[str] = typer.Option(None, help="make a symlink to the servo pty at this path"),
+        seed: Optional[int] = typer.Option(None, help="physics seed; default: the config's sim.seed"),
+        real_time_factor: Optional[float] = typer.Option(
+            None, help="1: real time; 2: twice as fast; 0: as fast as possible (follow the sim clock)"
+        ),
+        no_camera: bool = typer.Option(False, "--no-camera", help="do not render or publish frames"),
+        start: Optional[tuple[float, float]] = typer.Option(None, help="puck start X Y (m, plate frame)"),
+        verbose: bool = typer.Option(False, "--verbose", "-v"),
+    ):
+        """Run the simulated rig in real time: emulated servos on a pty, camera frames, truth and clock."""
+        import json
+        import signal
+
+        from services.sim.dynamixel_emu import PtyLinkError
+        from shared.bus import BusError
+        from shared.config import ConfigError, load_config
+
+        def fail(msg: str) -> None:
+            typer.echo(f"error: {msg}", err=True)
+            raise typer.Exit(2)
+
+        logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="sim: %(message)s")
+        try:
+            cfg = load_config(preset, config)
+        except ConfigError as e:
+            fail(str(e))
+        stop = threading.Event()
+
+        def handler(signum, frame):
+            stop.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+        try:
+            counters = serve(
+                cfg,
+                connect or list(cfg.bus.connect),
+                rig or cfg.bus.rig,
+                stop,
+                servo_link=servo_link,
+                seed=seed,
+                real_time_factor=real_time_factor,
+                camera=not no_camera,
+                start_xy_m=start,
+            )
+        except (BusError, PtyLinkError, ValueError) as e:
+            fail(str(e))
+        typer.echo("sim stopped: " + json.dumps(counters), err=True)
