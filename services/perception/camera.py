@@ -107,6 +107,8 @@ class OpenCVCamera(Camera):
         import cv2
 
         self.target = target
+        # OpenCV logs its own warnings about a failed open; our one-line error says it better
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
         is_index = target.isdigit()
         if not is_index and not Path(target).exists():
             raise CameraError(f"camera source opencv:{target}: no such device or video file")
@@ -189,8 +191,13 @@ class ZenohCamera(Camera):
         self._msg_seq = 0
         self._sub = Subscriber(session, "frame", rig, on_msg=self._on_frame)
 
-    def _on_frame(self, msg) -> None:  # zenoh's thread: hand over only
+    def _on_frame(self, msg) -> None:  # zenoh's thread: a size check and a hand-over only
+        ok = msg.encoding == "mono8" and msg.width > 0 and msg.height > 0 and len(msg.data) == msg.width * msg.height
         with self._cond:
+            if not ok:
+                self.bad += 1
+                self.last_error = f"frame {msg.width}x{msg.height} with {len(msg.data)} bytes of {msg.encoding}"
+                return
             self._msg_seq += 1
             if self._pending is not None:
                 self.skipped += 1
@@ -202,15 +209,8 @@ class ZenohCamera(Camera):
             return
         msg, seq, t_recv = self._pending
         self._pending = None
-        if (
-            msg.encoding != "mono8"
-            or msg.width <= 0
-            or msg.height <= 0
-            or len(msg.data) != msg.width * msg.height
-        ):
-            self.bad += 1
-            self.last_error = f"frame {msg.width}x{msg.height} with {len(msg.data)} bytes of {msg.encoding}"
-            return
+        if self._latest is not None and self._latest.seq > self._returned_seq:
+            self.skipped += 1
         img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
         self._latest = CameraFrame(img, msg.capture_stamp_ns or msg.stamp_ns, seq, t_recv)
 

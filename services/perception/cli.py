@@ -34,6 +34,7 @@ def register(app: typer.Typer) -> None:
             None, help="zenoh | opencv:INDEX | opencv:PATH (default: camera.source)"
         ),
         seconds: float = typer.Option(0.0, help="stop after this many seconds (0: until SIGINT/SIGTERM)"),
+        report_s: float = typer.Option(5.0, "--report-s", help="print rate, timing and drop counts this often"),
     ):
         """Estimate puck and plate state from camera frames and publish it on `state`."""
         import threading
@@ -81,7 +82,7 @@ def register(app: typer.Typer) -> None:
                 err=True,
             )
             try:
-                svc.run(stop, seconds=seconds)
+                svc.run(stop, seconds=seconds, report_every_s=report_s)
             except CameraError as e:
                 if not str(e).endswith("end of the video file"):
                     _fail(str(e))
