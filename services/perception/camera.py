@@ -192,11 +192,18 @@ class ZenohCamera(Camera):
         self._sub = Subscriber(session, "frame", rig, on_msg=self._on_frame)
 
     def _on_frame(self, msg) -> None:  # zenoh's thread: a size check and a hand-over only
-        ok = msg.encoding == "mono8" and msg.width > 0 and msg.height > 0 and len(msg.data) == msg.width * msg.height
+        ok = (
+            msg.encoding == "mono8"
+            and msg.width > 0
+            and msg.height > 0
+            and len(msg.data) == msg.width * msg.height
+        )
         with self._cond:
             if not ok:
                 self.bad += 1
-                self.last_error = f"frame {msg.width}x{msg.height} with {len(msg.data)} bytes of {msg.encoding}"
+                self.last_error = (
+                    f"frame {msg.width}x{msg.height} with {len(msg.data)} bytes of {msg.encoding}"
+                )
                 return
             self._msg_seq += 1
             if self._pending is not None:

@@ -34,7 +34,9 @@ def register(app: typer.Typer) -> None:
             None, help="zenoh | opencv:INDEX | opencv:PATH (default: camera.source)"
         ),
         seconds: float = typer.Option(0.0, help="stop after this many seconds (0: until SIGINT/SIGTERM)"),
-        report_s: float = typer.Option(5.0, "--report-s", help="print rate, timing and drop counts this often"),
+        report_s: float = typer.Option(
+            5.0, "--report-s", help="print rate, timing and drop counts this often"
+        ),
     ):
         """Estimate puck and plate state from camera frames and publish it on `state`."""
         import threading

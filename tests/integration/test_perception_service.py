@@ -19,7 +19,11 @@ FPS = 60.0
 
 def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 
@@ -75,7 +79,9 @@ def test_states_at_frame_rate_with_accurate_values_and_garbage_is_dropped(router
     from shared.topics import topic
 
     pub = FramePublisher(router)
-    perc = procs.start("perception", "--connect", router, "--source", "zenoh", "--report-s", "1", name="perception")
+    perc = procs.start(
+        "perception", "--connect", router, "--source", "zenoh", "--report-s", "1", name="perception"
+    )
     states = []
     lock = threading.Lock()
 
@@ -115,7 +121,11 @@ def test_states_at_frame_rate_with_accurate_values_and_garbage_is_dropped(router
             key = topic("frame").key("sim")
             from shared.bus import encode
 
-            for payload in (b"\x00garbage\xff", encode(Command(action=(0.1, 0.2))), encode(Frame(width=10, height=10, data=b"x"))):
+            for payload in (
+                b"\x00garbage\xff",
+                encode(Command(action=(0.1, 0.2))),
+                encode(Frame(width=10, height=10, data=b"x")),
+            ):
                 for _ in range(5):
                     session.put(key, payload)
             n_before = sub.received

@@ -61,8 +61,12 @@ def test_tilt_within_half_a_degree_and_puck_within_3_mm(cfg, renderer):
     traj = trajectory(90)
     states = run(est, renderer, traj)
     assert all(s.plate_valid and s.puck_valid for s in states)
-    tilt_err = np.array([np.degrees(np.array(s.plate_rpy_rad) - rpy) for s, (rpy, _, _) in zip(states, traj)])
-    puck_err = np.array([np.hypot(*(np.array(s.puck_xy_m) - xy)) for s, (_, xy, _) in zip(states, traj)])
+    tilt_err = np.array(
+        [np.degrees(np.array(s.plate_rpy_rad) - rpy) for s, (rpy, _, _) in zip(states, traj, strict=True)]
+    )
+    puck_err = np.array(
+        [np.hypot(*(np.array(s.puck_xy_m) - xy)) for s, (_, xy, _) in zip(states, traj, strict=True)]
+    )
     assert np.abs(tilt_err[:, :2]).mean() < 0.5 and np.abs(tilt_err[:, 2]).mean() < 0.5
     assert np.percentile(np.abs(tilt_err[:, :2]), 95) < 1.0
     assert puck_err.mean() < 0.003 and puck_err.max() < 0.008
@@ -100,7 +104,9 @@ def test_hidden_top_tag_is_held_briefly_then_the_plate_is_invalid(cfg, renderer)
     R, c = renderer.plate_pose(rpy)
     u, v = renderer.project(c + R @ np.array([*cfg.camera.top_tag_xy_m, 0.0]))
     covered = img.copy()
-    cv2.rectangle(covered, (int(u) - 60, int(v) - 60), (int(u) + 60, int(v) + 60), 90, -1)  # a hand over the tag
+    cv2.rectangle(
+        covered, (int(u) - 60, int(v) - 60), (int(u) + 60, int(v) + 60), 90, -1
+    )  # a hand over the tag
     hold_ns = int(cfg.perception.tag_hold_s * 1e9)
     assert est.process(img, 0).plate_valid
     assert est.process(covered, hold_ns // 2).plate_valid  # within the hold

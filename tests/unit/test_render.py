@@ -59,7 +59,9 @@ def test_tag_pose_from_a_frame_matches_the_rendered_pose(renderer, cfg, detector
     c = cfg.camera
     rpy = (4 * DEG, -6 * DEG, 0.02)
     img = renderer.render(rpy, (0.0, 0.1))
-    dets = detector.detect(img, estimate_tag_pose=True, camera_params=(c.fx, c.fy, c.cx, c.cy), tag_size=c.top_tag_size_m)
+    dets = detector.detect(
+        img, estimate_tag_pose=True, camera_params=(c.fx, c.fy, c.cx, c.cy), tag_size=c.top_tag_size_m
+    )
     top = next(d for d in dets if d.tag_id == c.top_tag_id)
     R_true = R_BASE_CAM.T @ rotation(*rpy) @ TAG_IN_PLANE
     ang = np.degrees(np.arccos(np.clip((np.trace(top.pose_R.T @ R_true) - 1) / 2, -1, 1)))
