@@ -1,0 +1,191 @@
+"""Actuation safety: the pure decisions, and the service loop over a fake servo bus and a local zenoh session."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from services.actuation.safety import Mode, Safety, describe_hw_error, hw_error_summary, slew
+from services.actuation.servo_bus import FakeServoBus, ServoBusError
+from shared import schemas
+from shared.config import load_config
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config("center")
+
+
+def test_commands_must_be_fresh_or_the_plate_holds_level(cfg):
+    s = Safety(cfg.actuation)
+    assert s.decide(0.0, float("inf")) == s.decide(0.0, float("inf"))
+    assert s.decide(0.0, float("inf")).mode is Mode.HOLD
+    assert s.decide(1.0, 0.05).mode is Mode.TRACK
+    assert s.decide(1.0, cfg.actuation.command_timeout_s + 0.01).mode is Mode.HOLD
+    assert "no fresh command" in s.decide(1.0, 0.3).reason
+
+
+def test_invalid_or_stale_state_holds_after_its_timeout_but_a_rig_without_perception_does_not(cfg):
+    t_out = cfg.actuation.state_timeout_s
+    s = Safety(cfg.actuation)
+    s.observe_state(None, float("inf"), 0.0)  # no perception at all: commands still drive
+    assert s.decide(0.0, 0.0).mode is Mode.TRACK
+    s.observe_state(False, 0.0, 1.0)
+    assert s.decide(1.0 + t_out / 2, 0.0).mode is Mode.TRACK  # a brief dropout is ridden through
+    s.observe_state(False, 0.0, 1.0 + t_out)
+    assert s.decide(1.0 + t_out, 0.0).mode is Mode.HOLD
+    s.observe_state(True, 0.0, 2.0)
+    assert s.decide(2.0, 0.0).mode is Mode.TRACK
+    # perception stopped: the last (valid) state grows old
+    s.observe_state(True, t_out + 0.05, 3.0)
+    d = s.decide(3.0, 0.0)
+    assert d.mode is Mode.HOLD and "state" in d.reason
+
+
+def test_hardware_error_latches_a_fault_until_cleared(cfg):
+    s = Safety(cfg.actuation)
+    assert not s.observe_hw_error((1, 2, 3, 4, 5, 6), (0,) * 6)
+    assert s.observe_hw_error((1, 2, 3, 4, 5, 6), (0, 0, 0x20, 0, 0, 0x04))
+    assert not s.observe_hw_error((1, 2, 3, 4, 5, 6), (0, 0, 0x20, 0, 0, 0x04))  # only the first latches
+    d = s.decide(0.0, 0.0)
+    assert d.mode is Mode.FAULT and "servo 3: overload" in d.reason and "servo 6: overheating" in d.reason
+    s.clear()
+    assert s.decide(0.0, 0.0).mode is Mode.TRACK
+
+
+def test_error_words_and_slew():
+    assert describe_hw_error(0x24) == "overheating, overload"
+    assert describe_hw_error(0x41).startswith("input voltage, unknown bits")
+    assert hw_error_summary((1, 2), (0, 1)) == "servo 2: input voltage"
+    out = slew(np.array([0.1, -0.2]), np.zeros(2), 0.05)
+    assert np.allclose(out, [0.05, -0.15])
+    assert np.allclose(slew(out, np.zeros(2), 1.0), 0.0)
+
+
+def test_fake_bus_torque_off_tries_every_servo_even_when_one_fails():
+    bus = FakeServoBus()
+    assert bus.set_torque(True) == []
+    bus.fail_torque_ids = {2}
+    errors = bus.set_torque(False)
+    assert len(errors) == 1 and "servo 2" in errors[0]
+    assert bus.torque == [False, True, False, False, False, False]  # all others are off
+
+
+# --- the service loop over a fake bus ---------------------------------------------------------------
+
+
+@pytest.fixture
+def service(cfg):
+    """An Actuation over FakeServoBus and a standalone zenoh peer session (no router, no network)."""
+    from services.actuation.main import Actuation
+    from shared.bus import Publisher, Subscriber, open_session
+
+    session = open_session(connect=(), mode="peer")
+    bus = FakeServoBus()
+    act = Actuation(cfg, bus, session, "unit")
+    pubs = {n: Publisher(session, n, "unit") for n in ("command", "fault", "state")}
+    alerts = Subscriber(session, "alert", "unit")
+    try:
+        act.start()
+        yield act, bus, pubs, alerts
+    finally:
+        act.shutdown()
+        act.close()
+        session.close()
+
+
+def _wait_for(cond, timeout_s=2.0):
+    ev = threading.Event()
+    for _ in range(int(timeout_s / 0.01)):
+        if cond():
+            return True
+        ev.wait(0.01)
+    return False
+
+
+def test_service_tilts_on_commands_clamps_bad_ones_and_holds_when_they_stop(service, cfg):
+    act, bus, pubs, _ = service
+    level = act.chain.level_ticks().tolist()
+    assert bus.torque == [True] * 6 and list(bus.writes[-1]) == level
+    now = 100.0
+    for k in range(5):
+        pubs["command"].put(schemas.Command(action=(5.0, -9.0)))
+        assert _wait_for(lambda k=k: act.sub_command.received > k)
+        act.step(now + 0.05 * k)
+    tilted = np.array(bus.writes[-1])
+    assert act.chain.clipped >= 1 and not np.array_equal(tilted, level)
+    # clamped: the very goals the extreme legal command (1, -1) gives through the same chain and timing
+    ref = act.chain.__class__(cfg.actuation, cfg.geometry)
+    for dt in (cfg.actuation.command_timeout_s, 0.05, 0.05, 0.05, 0.05):
+        expect = ref.command_to_ticks((1.0, -1.0), dt)
+    assert np.array_equal(tilted, expect)
+    pubs["command"].put(schemas.Command(action=(float("nan"), 0.0)))
+    assert _wait_for(lambda: act.sub_command.received > 5)
+    act.step(now + 0.3)
+    assert np.all(np.isfinite(bus.writes[-1]))
+    # no fresh command (the watchdog reads the real age of the last one): hold, ramping back to level
+    threading.Event().wait(cfg.actuation.command_timeout_s + 0.05)
+    t, n = now + 0.3, len(bus.writes)
+    d = act.step(t)
+    assert d.mode is Mode.HOLD and bus.writes[-1] != tuple(level)  # the first hold step is a ramp step
+    steps = []
+    while t < now + 1.0:
+        t += 0.01
+        act.step(t)
+        steps.append(np.abs(np.array(bus.writes[-1]) - level).max())
+    assert list(bus.writes[-1]) == level and len(bus.writes) > n + 3
+    assert all(b <= a for a, b in zip(steps, steps[1:], strict=False))  # monotone, no jump past level
+
+
+def test_service_hardware_error_turns_all_torque_off_and_alerts(service):
+    act, bus, _, alerts = service
+    bus.inject_error(4, 0x20)
+    act._telemetry(1.0, act.step(1.0))
+    assert bus.torque == [False] * 6 and act.safety.faulted
+    assert _wait_for(lambda: alerts.latest() is not None and alerts.latest().level == "error")
+    assert "servo 4: overload" in alerts.latest().message
+    n = len(bus.writes)
+    act.step(1.1)
+    assert len(bus.writes) == n  # no goals while faulted
+    # clear: reboot the servo in error, torque back on, level
+    act._apply_fault(schemas.Fault(kind="clear"), 2.0)
+    assert bus.reboots == [4] and bus.torque == [True] * 6 and not act.safety.faulted
+
+
+def test_service_buckle_moves_three_neutrals_and_clear_restores(service, cfg):
+    act, bus, pubs, _ = service
+    level = np.array(act.chain.level_ticks())
+    pubs["fault"].put(schemas.Fault(kind="buckle"))
+    assert _wait_for(lambda: act.sub_fault.received >= 1)
+    act.step(5.0)
+    buckled = np.array(bus.writes[-1])
+    moved = [s.id for s, d in zip(cfg.actuation.servos, buckled - level, strict=True) if abs(d) > 2000]
+    assert moved == list(cfg.actuation.buckle_servo_ids)  # 240° = 2731 ticks
+    pubs["fault"].put(schemas.Fault(kind="clear"))
+    assert _wait_for(lambda: act.sub_fault.received >= 2)
+    act.step(5.1)
+    assert np.array_equal(bus.writes[-1], level)
+
+
+def test_service_counts_and_drops_garbage_on_its_topics(service):
+    act, _, pubs, _ = service
+    from shared.topics import topic
+
+    raw = act.sub_command  # the subscriber decodes on zenoh's thread
+    session_pub = pubs["command"]._pub
+    session_pub.put(b"\x00garbage")
+    session_pub.put(schemas.Fault(kind="break").__class__.__name__.encode())
+    assert _wait_for(lambda: raw.dropped >= 2)
+    assert topic("command").type is schemas.Command
+    act.step(10.0)  # still steps
+
+
+def test_dynamixel_bus_missing_port_is_a_clear_error(tmp_path):
+    from services.actuation.servo_bus import DynamixelServoBus
+
+    with pytest.raises(ServoBusError, match="does not exist"):
+        DynamixelServoBus(str(tmp_path / "nope"))
+    with pytest.raises(ServoBusError, match="no serial port"):
+        DynamixelServoBus("")
