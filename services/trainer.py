@@ -161,8 +161,9 @@ def _check_obs(obs: Any, where: str) -> np.ndarray:
 class _Progress:
     """A one-line progress report on stderr (a \\r line on a terminal, sparse lines otherwise)."""
 
-    def __init__(self, stream: TextIO | None, total: int, label: str):
+    def __init__(self, stream: TextIO | None, total: int, label: str, metric: str = "reward"):
         self.stream = stream
+        self.metric = metric
         self.total = total
         self.label = label
         self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
@@ -186,7 +187,7 @@ class _Progress:
         eta_s = f"{eta / 60:.1f} min" if math.isfinite(eta) else "?"
         line = (
             f"{self.label} {step}/{self.total} ({100 * step / max(self.total, 1):.0f}%)  "
-            f"reward {reward_avg:9.2f}  {rate:6.1f} steps/s  eta {eta_s}"
+            f"{self.metric} {reward_avg:9.2f}  {rate:6.1f} steps/s  eta {eta_s}"
         )
         if self.tty:
             self.stream.write("\r" + line + "\x1b[K")
@@ -466,7 +467,7 @@ class Trainer:
         """The protocol of cfg.task.eval_protocol with learning and exploration off."""
         segs = self.eval_plan
         total = sum(s.steps for s in segs)
-        prog = _Progress(self.progress_stream, total, f"[eval {self.cfg.task.eval_protocol}]")
+        prog = _Progress(self.progress_stream, total, f"[eval {self.cfg.task.eval_protocol}]", "error cm")
         paths, actions, plan_ms = [], [], []
         obs = self.obs
         puck = self.puck_xy
@@ -502,10 +503,10 @@ class Trainer:
                     acts.append(a)
                     err.append(math.dist(puck, seg.setpoint_xy_m))
                     done += 1
-                    prog(done, -float(np.mean(err)) * 100)
+                    prog(done, float(np.mean(err)) * 100)
                 paths.append(np.asarray(path))
                 actions.append(np.asarray(acts))
-            prog(done, -float(np.mean(err)) * 100 if err else 0.0, force=True)
+            prog(done, float(np.mean(err)) * 100 if err else 0.0, force=True)
         finally:
             prog.close()
         result = evaluation.summarise(paths, segs)

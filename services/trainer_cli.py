@@ -193,6 +193,10 @@ def register(app: typer.Typer) -> None:
         except Interrupted as e:
             typer.echo(f"stopped: {e}", err=True)
             raise typer.Exit(130) from None
+        except KeyboardInterrupt:
+            # a second Ctrl-C, or one before the run started: the last complete checkpoint stands
+            typer.echo("stopped: interrupted; the last complete checkpoint is kept", err=True)
+            raise typer.Exit(130) from None
         except (ValueError, ModuleNotFoundError) as e:
             # bad values met inside the agent or sim (e.g. an unavailable device)
             _fail(str(e).splitlines()[0] if str(e) else type(e).__name__)

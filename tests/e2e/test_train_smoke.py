@@ -258,6 +258,11 @@ def test_arbitrary_task_moves_the_setpoint_every_900_steps(tmp_path):
     assert len(set(sp[:900])) == 1 and len(set(sp[900:1800])) == 1 and sp[899] != sp[900] != sp[1800]
     # evaluation: one release at the centre, then the puck travels between the grid points
     assert t.env.releases == [(0.0, 0.0)]
+    from services.report import make_report
+
+    files = {p.name for p in make_report([run])}
+    assert {"reward.png", "eval_paths.png", "mse_heatmap.png", "table.md"} <= files
+    assert "| pd | arbitrary | 1 |" in (run / "report" / "table.md").read_text()
 
 
 # -- the real entry point ---------------------------------------------------------------------
@@ -356,3 +361,58 @@ def test_resume_with_another_algorithm_exits_2(tmp_path):
     assert "that run has algo 'pd', not 'sac'" in r.stderr and "Traceback" not in r.stderr
     r = _cli("train", "--out", str(run), "--steps", "10", timeout=120)
     assert r.returncode == 2 and "already holds a run" in r.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_checkpoints_and_resume_continues(tmp_path):
+    _need_sim()
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "train",
+        "--algo",
+        "mppi",
+        "--task",
+        "center",
+        "--samples",
+        "16",
+        "--horizon",
+        "4",
+        "--steps",
+        "100000",
+        "--out",
+        str(run),
+        "--eval-steps",
+        "5",
+    ]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            m = run / "metrics.jsonl"
+            if m.is_file() and m.read_text().count("\n") >= 20:
+                break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[1]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "interrupted at step" in err and "Traceback" not in err
+    logged = _steps_logged(run)
+    ck = latest_checkpoint(run)
+    assert ck is not None and int(ck.name.split("-")[1]) == len(logged)  # the checkpoint is the interruption
+    r = _cli("train", "--resume", str(run), "--steps", str(len(logged) + 10), "--eval-steps", "5", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["resumed_from"] == len(logged)
+    assert _steps_logged(run) == list(range(len(logged) + 10))
