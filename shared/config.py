@@ -132,14 +132,34 @@ class StrutConfig(_Section):
     """HSA struts and servos (sim)."""
 
     natural_hz: PosFloat = 12.0  # plate tilt mode
-    damping_ratio: Annotated[float, Meta(gt=0, le=2.0)] = 0.15  # lightly damped: fast commands ring
+    damping_ratio: Annotated[float, Meta(gt=0, lt=1.0)] = 0.15  # lightly damped: fast commands ring
     servo_rate_rad_s: PosFloat = 46 * 2 * math.pi / 60  # XM430 no-load at 12 V
-    servo_kp_per_s: PosFloat = 60.0  # servo position-loop bandwidth
+    servo_kp_per_s: PosFloat = 100.0  # servo position-loop bandwidth, 1/s
     tilt_gain: PosFloat = 0.88  # achieved/commanded tilt (no ball joints)
     roll_pitch_coupling: float = 0.08  # pitch leaks into roll and back
     yaw_per_tilt: float = 0.05  # rad of yaw per rad of tilt magnitude
     tilt_offset_rad: tuple[float, float] = (0.003, -0.002)  # the plate is never quite level
     wear: UnitFloat = 0.0  # 0 new → 1 worn (Table I: 136 → 124 mm, 12.3 → 13.8 mm/rad)
+    new_nominal_len_m: PosFloat = 0.136  # Table I, the physical HSA (the chain's calibration may differ)
+    new_ext_rate_m_per_rad: PosFloat = 0.0123
+    worn_nominal_len_m: PosFloat = 0.124  # Table I, after ~80 h
+    worn_ext_rate_m_per_rad: PosFloat = 0.0138
+    worn_stiffness: Annotated[float, Meta(gt=0, le=1.0)] = 0.8  # worn HSAs are softer
+    # buckling: a strut extended this far past the mean of its two neighbours snaps into a buckled
+    # state and stays there until retracted below unbuckle_extension_m (hysteresis)
+    buckle_extension_m: PosFloat = 0.02
+    unbuckle_extension_m: PosFloat = 0.008
+    buckled_slope: UnitFloat = 0.1  # fraction of further extension a buckled strut still passes on
+    buckled_stiffness: Annotated[float, Meta(gt=0, le=1.0)] = 0.15  # relative axial stiffness
+    buckle_noise_m: NonNegFloat = 0.0005  # load-dependent jitter of a buckled strut (per control step)
+    break_servo_ids: tuple[int, ...] = (2, 4, 6)  # which struts `break` cuts by default
+    broken_stiffness: tuple[float, ...] = (0.45, 0.3, 0.2)  # relative stiffness of each cut strut
+    broken_tension_ratio: UnitFloat = 0.5  # a cut strut pulls weaker than it pushes
+    broken_sag_m: float = -0.003  # a cut strut's rest length changes
+    limp_stiffness: Annotated[float, Meta(gt=0, le=1.0)] = 0.3  # torque off: the HSA back-drives
+    limp_tau_s: PosFloat = 0.3  # torque off: relaxation toward the neutral angle
+    axial_stiffness_n_per_m: PosFloat = 3000.0  # one intact HSA (for the servo current)
+    plate_mass_kg: PosFloat = 0.6
 
 
 class MeasurementConfig(_Section):
@@ -149,6 +169,7 @@ class MeasurementConfig(_Section):
     tilt_noise_rad: NonNegFloat = 0.004
     delay_s: NonNegFloat = 0.04
     vel_filter_hz: PosFloat = 8.0  # low-pass on finite-difference velocity
+    rate_hz: PosFloat = 60.0  # camera frames per second
 
 
 class SimConfig(_Section):

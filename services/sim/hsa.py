@@ -1,0 +1,82 @@
+"""HSA strut mechanics: rest length from servo angle, wear, buckling with hysteresis, cut struts.
+
+Pure numpy functions on (…, 6) arrays (one column per strut, strut i on
+servo i), used by ``services.sim.physics.Rig``:
+
+- rest length L = nominal + rate·direction·angle (the same linear extension
+  assumption as Table I, but with the *physical* HSA's values, which wear
+  moves from 136 mm, 12.3 mm/rad to 124 mm, 13.8 mm/rad while the command
+  chain keeps its calibration);
+- buckling: a strut extended far past its two neighbours (the paper's +240°
+  neutral offset) snaps into a buckled state (``update_buckled``); while
+  buckled it passes on only a small fraction of further extension (near
+  singularity: rotating it further does little) and is much softer; it
+  recovers only when retracted well below the snap point (hysteresis);
+- weights: each strut's relative axial stiffness (wear, buckled, cut — with
+  weaker tension than compression — and limp when its servo's torque is off),
+  which the plate model uses to weight the struts' pull on the plate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.config import StrutConfig
+
+_PREV = np.array([5, 0, 1, 2, 3, 4])  # ring neighbours: strut i sits between i-1 and i+1
+_NEXT = np.array([1, 2, 3, 4, 5, 0])
+
+
+def physical_len_rate(cfg: StrutConfig, wear: float) -> tuple[float, float]:
+    """(nominal length m, extension rate m/rad) of a physical HSA at wear level 0 (new) .. 1 (worn)."""
+    w = min(1.0, max(0.0, float(wear)))
+    nom = (1 - w) * cfg.new_nominal_len_m + w * cfg.worn_nominal_len_m
+    rate = (1 - w) * cfg.new_ext_rate_m_per_rad + w * cfg.worn_ext_rate_m_per_rad
+    return nom, rate
+
+
+def wear_stiffness(cfg: StrutConfig, wear: float) -> float:
+    w = min(1.0, max(0.0, float(wear)))
+    return (1 - w) + w * cfg.worn_stiffness
+
+
+def neighbour_extension(lengths_m: np.ndarray) -> np.ndarray:
+    """How far each strut is extended past the mean of its two ring neighbours (same shape)."""
+    L = np.asarray(lengths_m)
+    return L - 0.5 * (L[..., _PREV] + L[..., _NEXT])
+
+
+def effective_lengths(rest_len_m: np.ndarray, buckled: np.ndarray, cfg: StrutConfig) -> np.ndarray:
+    """Length each strut effectively pushes the plate to: a buckled strut passes on little extension."""
+    if not buckled.any():
+        return rest_len_m
+    d = neighbour_extension(rest_len_m)
+    excess = np.maximum(d - cfg.unbuckle_extension_m, 0.0) * buckled
+    return rest_len_m - (1.0 - cfg.buckled_slope) * excess
+
+
+def update_buckled(rest_len_m: np.ndarray, buckled: np.ndarray, cfg: StrutConfig) -> np.ndarray:
+    """Latch (6,) bool: snap in above buckle_extension_m, recover below unbuckle_extension_m."""
+    d = neighbour_extension(rest_len_m)
+    return np.where(buckled, d > cfg.unbuckle_extension_m, d > cfg.buckle_extension_m)
+
+
+def strut_weights(
+    cfg: StrutConfig,
+    wear: float,
+    buckled: np.ndarray,
+    broken_stiffness: np.ndarray,
+    in_tension: np.ndarray,
+    torque_on: np.ndarray,
+) -> np.ndarray:
+    """Relative axial stiffness (6,) of each strut; 1 is an intact, new HSA under a stiff servo.
+
+    ``broken_stiffness`` is 1 for intact struts and the cut stiffness for cut ones;
+    ``in_tension`` marks struts currently pulling the plate (a cut HSA pulls weaker).
+    """
+    w = np.full(6, wear_stiffness(cfg, wear))
+    w = np.where(buckled, w * cfg.buckled_stiffness, w)
+    cut = broken_stiffness < 1.0
+    w = np.where(cut, w * broken_stiffness * np.where(in_tension, cfg.broken_tension_ratio, 1.0), w)
+    w = np.where(torque_on, w, w * cfg.limp_stiffness)
+    return w

@@ -1,0 +1,94 @@
+"""A webcam-like measurement of the simulated state: frames at a fixed rate, noise, a delay, velocity.
+
+``Measurement`` turns the rig's per-substep trace into what the perception
+pipeline would deliver: a frame every 1/rate_hz seconds, each with Gaussian
+pose noise (puck position, plate roll/pitch/yaw), available only ``delay_s``
+after it was captured, and a puck velocity from the finite difference of
+successive noisy frames through a first-order low-pass (as perception does).
+It is pure and seeded (its own ``rng``); the env uses it, and anything that
+wants sim observations without a camera can reuse it.
+
+    meas = Measurement(cfg.sim.measurement, rng)
+    meas.reset(t_s, puck_xy, plate_rpy)          # a clean first frame (no history yet)
+    meas.record(trace.t_s, trace.puck_xy_m, trace.plate_rpy_rad)  # after every rig.step
+    x, y, vx, vy, roll, pitch, yaw = meas.read(t_s)               # latest frame delivered by t_s
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from shared.config import MeasurementConfig
+
+
+class Measurement:
+    def __init__(self, cfg: MeasurementConfig, rng: np.random.Generator):
+        self.cfg = cfg
+        self.rng = rng
+        self.period_s = 1.0 / cfg.rate_hz
+        self.alpha = 1.0 - math.exp(-2 * math.pi * cfg.vel_filter_hz * self.period_s)
+        self.frames: deque[tuple] = deque()
+        self._next_t = 0.0
+        self._last = None  # (t, x, y) of the previous noisy frame
+        self._vel = (0.0, 0.0)
+        self.frames_made = 0
+
+    def reset(self, t_s: float, puck_xy, plate_rpy) -> None:
+        """Forget the history; the newest frame is the given state, at rest, already delivered."""
+        self.frames.clear()
+        x, y = float(puck_xy[0]), float(puck_xy[1])
+        r, p, w = (float(v) for v in plate_rpy)
+        self._last = (t_s, x, y)
+        self._vel = (0.0, 0.0)
+        self.frames.append((t_s - self.cfg.delay_s, x, y, 0.0, 0.0, r, p, w))
+        self._next_t = t_s + self.period_s
+
+    def record(self, t_s: np.ndarray, puck_xy: np.ndarray, plate_rpy: np.ndarray) -> None:
+        """Capture the frames that fall into this trace (times must be increasing, sampled finely)."""
+        n = len(t_s)
+        if n == 0:
+            return
+        t_end = float(t_s[-1])
+        if self._next_t > t_end + 1e-12:
+            return
+        times = np.arange(self._next_t, t_end + 1e-12, self.period_s)
+        if len(times) == 0:
+            return
+        self._next_t = float(times[-1]) + self.period_s
+        # the substep at or just before each frame time (the camera's exposure instant)
+        idx = np.clip(np.searchsorted(t_s, times + 1e-12, side="right") - 1, 0, n - 1)
+        c = self.cfg
+        noise = self.rng.standard_normal((len(times), 5))
+        xy = puck_xy[idx] + c.pos_noise_m * noise[:, :2]
+        rpy = plate_rpy[idx] + c.tilt_noise_rad * noise[:, 2:]
+        a = self.alpha
+        vx, vy = self._vel
+        last = self._last
+        for k, tk in enumerate(times.tolist()):
+            x, y = float(xy[k, 0]), float(xy[k, 1])
+            if last is not None and tk > last[0]:
+                dt = tk - last[0]
+                vx += a * ((x - last[1]) / dt - vx)
+                vy += a * ((y - last[2]) / dt - vy)
+            last = (tk, x, y)
+            self.frames.append((tk, x, y, vx, vy, float(rpy[k, 0]), float(rpy[k, 1]), float(rpy[k, 2])))
+        self._last = last
+        self._vel = (vx, vy)
+        self.frames_made += len(times)
+        # keep what a delayed read can still need, plus some slack
+        horizon = t_end - c.delay_s - 1.0
+        while len(self.frames) > 2 and self.frames[1][0] < horizon:
+            self.frames.popleft()
+
+    def read(self, t_s: float) -> np.ndarray:
+        """[x, y, vx, vy, roll, pitch, yaw] of the newest frame delivered by ``t_s`` (capture + delay)."""
+        if not self.frames:
+            raise RuntimeError("Measurement.read before reset")
+        cutoff = t_s - self.cfg.delay_s + 1e-9
+        for f in reversed(self.frames):
+            if f[0] <= cutoff:
+                return np.array(f[1:])
+        return np.array(self.frames[0][1:])
