@@ -1,0 +1,212 @@
+"""Router, sim and actuation as real processes on loopback: commands tilt the emulated rig, safety holds.
+
+The sim serves its six emulated servos on a pty (linked into tmp_path), the
+actuation service drives them through dynamixel-sdk, and the test watches the
+sim's ground truth (SimTruth) over zenoh.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from shared import schemas
+from shared.config import load_config
+from tests.procs import REPO
+
+CFG = load_config("center")
+TILT_MAX = CFG.actuation.tilt_max_rad
+
+
+class Watch:
+    """Records every message of some topics with its arrival time (monotonic)."""
+
+    def __init__(self, session, names, rig="sim"):
+        from shared.bus import Subscriber
+
+        self.log: dict[str, list] = {n: [] for n in names}
+        self._lock = threading.Lock()
+        self.subs = {n: Subscriber(session, n, rig, on_msg=lambda m, n=n: self._add(n, m)) for n in names}
+
+    def _add(self, name, msg):
+        with self._lock:
+            self.log[name].append((time.monotonic(), msg))
+
+    def items(self, name, since=0.0):
+        with self._lock:
+            return [(t, m) for t, m in self.log[name] if t >= since]
+
+    def latest(self, name):
+        with self._lock:
+            return self.log[name][-1][1] if self.log[name] else None
+
+    def wait(self, name, cond=lambda m: True, timeout_s=10.0, since=0.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for t, m in self.items(name, since):
+                if cond(m):
+                    return t, m
+            time.sleep(0.01)
+        return None
+
+
+@pytest.fixture
+def rig(router, procs, tmp_path):
+    """router + sim serve (no camera) + actuation on the sim's servo link; yields handles and a bus watch."""
+    from shared.bus import Publisher, open_session
+
+    link = tmp_path / "ttyDXL"
+    sim = procs.start(
+        "sim", "serve", "--no-camera", "--servo-link", str(link), "--connect", router, name="sim"
+    )
+    deadline = time.monotonic() + 30
+    while not link.exists() and time.monotonic() < deadline and sim.alive():
+        time.sleep(0.05)
+    assert link.exists(), sim.output()
+    act = procs.start("actuation", "--port", str(link), "--connect", router, "-v", name="actuation")
+    session = open_session(connect=[router])
+    try:
+        watch = Watch(session, ["truth", "telemetry", "alert", "command"])
+        pubs = {n: Publisher(session, n, "sim") for n in ("command", "fault")}
+        up = watch.wait("telemetry", lambda m: m.torque_on, timeout_s=30)
+        assert up is not None, act.output()
+        yield {"sim": sim, "act": act, "watch": watch, "pubs": pubs, "link": link, "router": router}
+    finally:
+        for s in watch.subs.values():
+            s.close()
+        session.close()
+
+
+def _publish(pub, action, seconds, rate_hz=20.0):
+    end = time.monotonic() + seconds
+    t = 0.0
+    while time.monotonic() < end:
+        t = time.monotonic()
+        pub.put(schemas.Command(action=action, source="test"))
+        time.sleep(1.0 / rate_hz)
+    return t
+
+
+def _rp(truth):
+    return truth.plate_rpy_rad[0], truth.plate_rpy_rad[1]
+
+
+def test_scripted_teleop_tilts_the_plate_and_it_returns_to_level_when_commands_stop(rig):
+    w = rig["watch"]
+    script = "0.8 0 1.2\n0 -0.8 1.2\n"
+    t0 = time.monotonic()
+    tele = subprocess.run(
+        [sys.executable, "-m", "services.cli", "teleop", "--connect", rig["router"], "--rate", "20"],
+        input=script,
+        text=True,
+        capture_output=True,
+        cwd=REPO,
+        timeout=30,
+    )
+    assert tele.returncode == 0, tele.stderr
+    cmds = w.items("command", since=t0)
+    assert len(cmds) >= 30 and all(m.source == "teleop" for _, m in cmds)
+    t_last = cmds[-1][0]
+    # each phase: the last truth before the next phase began
+    by_action = {}
+    for tc, c in cmds:
+        by_action.setdefault(c.action, []).append(tc)
+    t_roll_end = max(by_action[(0.8, 0.0)])
+    t_pitch_end = max(by_action[(0.0, -0.8)])
+    roll_truth = [m for t, m in w.items("truth", t0) if t <= t_roll_end]
+    pitch_truth = [m for t, m in w.items("truth", t0) if t_roll_end < t <= t_pitch_end]
+    assert roll_truth and pitch_truth
+    expected = 0.8 * TILT_MAX
+    roll, pitch = _rp(roll_truth[-1])
+    assert 0.5 * expected < roll < 1.5 * expected and abs(pitch) < 0.3 * expected, (roll, pitch)
+    roll, pitch = _rp(pitch_truth[-1])
+    assert -1.5 * expected < pitch < -0.5 * expected and abs(roll) < 0.3 * expected, (roll, pitch)
+    # commands stopped at t_last: within 0.5 s the plate is level (its own offset is ~3 mrad) and stays so
+    level = w.wait("truth", lambda m: max(map(abs, _rp(m))) < 0.012, timeout_s=3.0, since=t_last)
+    assert level is not None
+    assert level[0] - t_last < 0.5, f"level after {level[0] - t_last:.3f} s"
+    time.sleep(0.3)
+    late = [m for t, m in w.items("truth", level[0] + 0.15)]
+    assert late and all(max(map(abs, _rp(m))) < 0.02 for m in late)
+    tel = w.latest("telemetry")
+    assert tel.holding_level and tel.torque_on
+    assert any(a.source == "actuation" and "holding level" in a.message for _, a in w.items("alert", t0))
+
+
+def test_sigterm_to_actuation_turns_all_six_servos_off(rig):
+    w = rig["watch"]
+    assert all(w.latest("truth").torque_on)
+    _publish(rig["pubs"]["command"], (0.5, 0.5), 0.5)
+    t = time.monotonic()
+    rig["act"].signal(signal.SIGTERM)
+    assert rig["act"].wait(10) == 0, rig["act"].output()
+    off = w.wait("truth", lambda m: m.torque_on == (False,) * 6, timeout_s=3.0, since=t)
+    assert off is not None, rig["act"].output()
+    assert "Traceback" not in rig["act"].output()
+    # and the emulated servos say so themselves, over the same port, with the real SDK
+    from dynamixel_sdk import PacketHandler, PortHandler
+
+    port = PortHandler(str(rig["link"]))
+    assert port.openPort()
+    try:
+        ph = PacketHandler(2.0)
+        for i in range(1, 7):
+            assert ph.read1ByteTxRx(port, i, 64)[:2] == (0, 0)
+    finally:
+        port.closePort()
+
+
+def test_injected_servo_error_ends_with_all_torque_off_and_an_alert(rig):
+    w = rig["watch"]
+    _publish(rig["pubs"]["command"], (0.3, 0.0), 0.4)
+    t = time.monotonic()
+    rig["pubs"]["fault"].put(schemas.Fault(kind="servo_error", servo_ids=(3,), error_bits=0x20))
+    alert = w.wait("alert", lambda a: a.level == "error" and "servo 3" in a.message, timeout_s=5.0, since=t)
+    assert alert is not None, rig["act"].output()
+    assert "overload" in alert[1].message and "torque off" in alert[1].message
+    assert w.wait("truth", lambda m: m.torque_on == (False,) * 6, timeout_s=3.0, since=t) is not None
+    # commands no longer move anything while faulted
+    _publish(rig["pubs"]["command"], (0.8, 0.0), 0.5)
+    tel = w.wait("telemetry", lambda m: not m.torque_on and m.hw_error[2] == 0x20, timeout_s=3.0, since=t)
+    assert tel is not None
+    assert rig["act"].alive() and rig["sim"].alive()
+
+
+def test_garbage_and_out_of_range_commands_are_survived_and_clamped(rig):
+    w = rig["watch"]
+    raw_cmd, raw_fault = rig["pubs"]["command"]._pub, rig["pubs"]["fault"]._pub
+    for junk in (b"", b"\xff" * 50, b"not msgpack", schemas.Fault().__class__.__name__.encode()):
+        raw_cmd.put(junk)
+        raw_fault.put(junk)
+    rig["pubs"]["command"].put(schemas.Command(action=(float("nan"), float("inf"))))
+    t = time.monotonic()
+    _publish(rig["pubs"]["command"], (5.0, -9.0), 1.2)
+    tilted = [m for tt, m in w.items("truth", t + 0.6)]
+    assert tilted
+    roll, pitch = _rp(tilted[-1])
+    # the command saturates at the tilt limit: roll > 0, pitch < 0, neither beyond the limit (plus the sim's slack)
+    assert 0.5 * TILT_MAX < roll < 1.3 * TILT_MAX and -1.3 * TILT_MAX < pitch < -0.5 * TILT_MAX, (roll, pitch)
+    assert all(math.isfinite(v) for m in tilted for v in m.plate_rpy_rad)
+    assert rig["act"].alive() and rig["sim"].alive()
+    assert w.latest("telemetry").torque_on
+
+
+def test_missing_serial_port_is_a_one_line_error(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "actuation", "--port", str(tmp_path / "ttyNONE")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=30,
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "does not exist" in lines[0] and "Traceback" not in out.stderr
+    assert not Path(tmp_path / "ttyNONE").exists()
