@@ -134,3 +134,58 @@ def save_calibration(path: str | Path, K: np.ndarray, dist: np.ndarray, size: tu
         fs.write("distortion_coefficients", np.asarray(dist, float).reshape(1, -1))
     finally:
         fs.release()
+
+
+class RectifiedView:
+    """One frame seen through an ideal pinhole camera with matrix K: crops are undistorted on demand.
+
+    Only the regions the trackers look at are remapped (a whole 1280×720 remap costs
+    about as much as the rest of the pipeline); without distortion crops are plain views.
+    """
+
+    def __init__(self, gray: np.ndarray, maps: tuple[np.ndarray, np.ndarray] | None):
+        self.gray = gray
+        self.maps = maps
+        self.shape = gray.shape
+        self._full: np.ndarray | None = None
+
+    def crop(self, u0: int, v0: int, u1: int, v1: int) -> np.ndarray:
+        if self.maps is None:
+            return self.gray[v0:v1, u0:u1]
+        if self._full is not None:
+            return self._full[v0:v1, u0:u1]
+        import cv2
+
+        m1, m2 = self.maps
+        return cv2.remap(self.gray, m1[v0:v1, u0:u1], m2[v0:v1, u0:u1], cv2.INTER_LINEAR)
+
+    def full(self) -> np.ndarray:
+        if self.maps is None:
+            return self.gray
+        if self._full is None:
+            import cv2
+
+            self._full = cv2.remap(self.gray, *self.maps, cv2.INTER_LINEAR)
+        return self._full
+
+
+class Rectifier:
+    """Undistortion maps for the calibrated lens (none when the distortion is zero)."""
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray | None, size: tuple[int, int]):
+        self.K = np.asarray(K, float)
+        self.maps = None
+        if dist is not None and np.any(dist):
+            import cv2
+
+            self.maps = cv2.initUndistortRectifyMap(
+                self.K, np.asarray(dist, float), None, self.K, size, cv2.CV_16SC2
+            )
+        self.size = size
+
+    def view(self, gray: np.ndarray) -> RectifiedView:
+        if self.maps is not None and gray.shape != (self.size[1], self.size[0]):
+            raise ValueError(
+                f"frame is {gray.shape[1]}x{gray.shape[0]}, the calibration is for {self.size[0]}x{self.size[1]}"
+            )
+        return RectifiedView(gray, self.maps)

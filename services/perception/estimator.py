@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from services.perception.calibration import Rectifier
 from services.perception.puck import PuckDetector, ray_cast
 from services.perception.tags import PlatePose, TagPose, TagTracker, plate_pose
 from shared.config import Config
@@ -88,8 +89,8 @@ class Estimator:
         self.cfg = cfg
         self.cam, self.perc = cfg.camera, cfg.perception
         self.K = np.asarray(K, float)
-        self.dist = None if dist is None or not np.any(dist) else np.asarray(dist, float).ravel()
-        self.tags = TagTracker(self.cam, self.perc, self.K, self.dist)
+        self.rectifier = Rectifier(self.K, dist, (self.cam.width, self.cam.height))
+        self.tags = TagTracker(self.cam, self.perc, self.K)
         self.puck = PuckDetector(self.cam, self.perc, cfg.geometry.puck_radius_m, self.K)
         self.vel = VelocityFilter(self.perc.vel_filter_hz)
         self._held: dict[int, tuple[TagPose, int]] = {}  # tag id → (pose, capture ns)
@@ -114,7 +115,8 @@ class Estimator:
         t0 = time.perf_counter()
         if gray.ndim == 3:
             gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
-        found = self.tags.detect(gray)
+        view = self.rectifier.view(gray)
+        found = self.tags.detect(view)
         top = self._pose(found, self.cam.top_tag_id, capture_stamp_ns)
         base = self._pose(found, self.cam.base_tag_id, capture_stamp_ns)
         plate = plate_pose(top, base, self.cam) if top is not None and base is not None else None
@@ -124,10 +126,10 @@ class Estimator:
             self._last_rpy = tuple(float(a) for a in plate.rpy_rad)
 
         puck_valid = False
-        px = self.puck.detect(gray, plate) if plate_valid else None
+        px = self.puck.detect(view, plate) if plate_valid else None
         self.last_puck_px = None if px is None else px.uv
         if px is not None:
-            xy = ray_cast(px.uv, plate, self.cam, self.K, self.dist)
+            xy = ray_cast(px.uv, plate, self.cam, self.K)
             if xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01):
                 puck_valid = True
                 self._last_xy = xy

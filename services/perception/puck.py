@@ -5,8 +5,9 @@ so of a predictable radius in pixels once the plate's distance is known) first
 in a window around its last position; when it is not there, in the whole frame
 at half resolution, refined at full resolution around the coarse hit.
 
-``ray_cast`` turns the rim centre's pixel into plate coordinates: the pixel's
-ray (after undistortion) meets the plane parallel to the plate surface at the
+Pixels are those of the ideal pinhole camera ``K``: the detector reads the
+frame through a ``RectifiedView`` (undistorted crops). ``ray_cast`` turns the
+rim centre's pixel into plate coordinates: the pixel's ray meets the plane parallel to the plate surface at the
 rim's height (``camera.puck_above_plate_m``); the hit, expressed in the plate
 frame relative to the plate centre, is the puck position.
 """
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from services.perception.calibration import RectifiedView
 from services.perception.tags import PlatePose
 from shared.config import CameraConfig, PerceptionConfig
 
@@ -49,7 +51,9 @@ class PuckDetector:
             return self.puck_radius_m * self.K[0, 0] / max(depth, 1e-3)
         return self._last_r
 
-    def detect(self, gray: np.ndarray, plate: PlatePose | None) -> PuckPixel | None:
+    def detect(self, frame: RectifiedView | np.ndarray, plate: PlatePose | None) -> PuckPixel | None:
+        if isinstance(frame, np.ndarray):
+            frame = RectifiedView(frame, None)
         r_exp = self.expected_radius_px(plate)
         if (
             r_exp is None
@@ -60,14 +64,14 @@ class PuckDetector:
             r_lo, r_hi = r_exp * (1 - self.perc.puck_radius_tol), r_exp * (1 + self.perc.puck_radius_tol)
         hit = None
         if self._last_uv is not None:
-            hit = self._search(gray, self._last_uv, self.perc.puck_search_px, r_lo, r_hi)
+            hit = self._search(frame, self._last_uv, self.perc.puck_search_px, r_lo, r_hi)
         full = False
         if hit is None:
             full = True
             self.full_searches += 1
-            coarse = self._search_full(gray, r_lo, r_hi)
+            coarse = self._search_full(frame, r_lo, r_hi)
             if coarse is not None:
-                hit = self._search(gray, coarse, int(max(r_hi, 8) * 1.5), r_lo, r_hi)
+                hit = self._search(frame, coarse, int(max(r_hi, 8) * 1.5), r_lo, r_hi)
         if hit is None:
             self._last_uv = None
             return None
@@ -90,41 +94,34 @@ class PuckDetector:
             return []
         return [c for c in circles.reshape(-1, 3) if r_lo <= c[2] <= r_hi]
 
-    def _search(self, gray: np.ndarray, centre: np.ndarray, half: int, r_lo: float, r_hi: float):
-        h, w = gray.shape
+    def _search(self, frame: RectifiedView, centre: np.ndarray, half: int, r_lo: float, r_hi: float):
+        h, w = frame.shape
         half = max(half, int(np.ceil(r_hi)) + 8)
         u0, v0 = max(int(centre[0]) - half, 0), max(int(centre[1]) - half, 0)
         u1, v1 = min(int(centre[0]) + half, w), min(int(centre[1]) + half, h)
         if u1 - u0 < 2 * r_lo or v1 - v0 < 2 * r_lo:
             return None
-        cands = self._hough(gray[v0:v1, u0:u1], r_lo, r_hi)
+        cands = self._hough(frame.crop(u0, v0, u1, v1), r_lo, r_hi)
         if not cands:
             return None
         # the strongest circle close to where we looked (the list comes best first)
         c = min(cands[:3], key=lambda c: np.hypot(c[0] + u0 - centre[0], c[1] + v0 - centre[1]))
         return np.array([c[0] + u0, c[1] + v0], float), float(c[2])
 
-    def _search_full(self, gray: np.ndarray, r_lo: float, r_hi: float):
-        small = cv2.pyrDown(gray)
+    def _search_full(self, frame: RectifiedView, r_lo: float, r_hi: float):
+        small = cv2.pyrDown(frame.full())
         cands = self._hough(small, r_lo / 2, r_hi / 2)
         if not cands:
             return None
         return np.array(cands[0][:2], float) * 2 + 0.5
 
 
-def undistort_pixel(uv: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
-    """Normalised image coordinates (x/z, y/z) of a pixel."""
-    if dist is None or not np.any(dist):
-        return np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1]])
-    return cv2.undistortPoints(np.asarray(uv, float).reshape(1, 1, 2), K, dist).reshape(2)
+def ray_cast(uv: np.ndarray, plate: PlatePose, cam: CameraConfig, K: np.ndarray):
+    """Puck position (x, y) in the plate frame, metres from the plate centre; None if the ray misses.
 
-
-def ray_cast(
-    uv: np.ndarray, plate: PlatePose, cam: CameraConfig, K: np.ndarray, dist: np.ndarray | None = None
-):
-    """Puck position (x, y) in the plate frame, metres from the plate centre; None if the ray misses."""
-    xn = undistort_pixel(uv, K, dist)
-    d = np.array([xn[0], xn[1], 1.0])
+    ``uv`` is a pixel of the ideal pinhole camera ``K`` (already undistorted).
+    """
+    d = np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])
     n = plate.R_cam_plate[:, 2]
     q0 = plate.centre_cam_m + n * cam.puck_above_plate_m
     denom = float(n @ d)

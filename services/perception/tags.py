@@ -6,9 +6,10 @@ corners (a crop with shifted principal point), which costs a fraction of a
 full-frame search; a tag not found there is searched in the whole frame.
 
 Poses come from pupil-apriltags (``estimate_tag_pose`` with the calibrated
-pinhole intrinsics). When the calibration has lens distortion, the pose is
-recomputed from the corners with ``cv2.solvePnP`` and the distortion model,
-starting from the library's pose.
+pinhole intrinsics). It knows no lens distortion, so it is given undistorted
+pixels: the tracker reads its regions through a ``RectifiedView`` (only the
+searched crops are remapped), and all pixel coordinates here are those of the
+ideal pinhole camera ``K``.
 
 Conventions: a pose maps tag coordinates to camera coordinates
 (``p_cam = R @ p_tag + t``); tag frame as in the apriltag library (x right,
@@ -20,9 +21,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from services.perception.calibration import RectifiedView
 from shared.config import CameraConfig, PerceptionConfig
 from shared.kinematics import euler_from_rotation
 
@@ -58,21 +59,14 @@ def plate_pose(top: TagPose, base: TagPose, cam: CameraConfig) -> PlatePose:
     return PlatePose(R_cam_plate, centre, R_base_plate, euler_from_rotation(R_base_plate))
 
 
-# Corners of a tag of edge 1 in the tag frame, in the order pupil-apriltags reports them.
-_UNIT_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
-
-
 class TagTracker:
     """Finds the top and base tags in each frame; remembers where they were to search there first."""
 
-    def __init__(
-        self, cam: CameraConfig, perc: PerceptionConfig, K: np.ndarray, dist: np.ndarray | None = None
-    ):
+    def __init__(self, cam: CameraConfig, perc: PerceptionConfig, K: np.ndarray):
         from pupil_apriltags import Detector
 
         self.cam, self.perc = cam, perc
         self.K = np.asarray(K, float)
-        self.dist = None if dist is None or not np.any(dist) else np.asarray(dist, float).ravel()
         self.sizes = {cam.top_tag_id: cam.top_tag_size_m, cam.base_tag_id: cam.base_tag_size_m}
         if len(self.sizes) != 2:
             raise ValueError("camera.top_tag_id and camera.base_tag_id must differ")
@@ -91,10 +85,12 @@ class TagTracker:
     def reset(self) -> None:
         self._last.clear()
 
-    def detect(self, gray: np.ndarray) -> dict[int, TagPose]:
-        """Poses of the configured tags found in ``gray`` (uint8, H×W), by tag id."""
+    def detect(self, frame: RectifiedView | np.ndarray) -> dict[int, TagPose]:
+        """Poses of the configured tags in the frame (a view, or an undistorted uint8 H×W image), by id."""
+        if isinstance(frame, np.ndarray):
+            frame = RectifiedView(frame, None)
         found: dict[int, TagPose] = {}
-        h, w = gray.shape
+        h, w = frame.shape
         for tag_id, corners in list(self._last.items()):
             m = self.perc.tag_roi_margin_px
             u0, v0 = np.floor(corners.min(axis=0)).astype(int) - m
@@ -103,13 +99,13 @@ class TagTracker:
             if u1 - u0 < 16 or v1 - v0 < 16:
                 continue
             self.roi_searches += 1
-            for p in self._run(gray[v0:v1, u0:u1], (u0, v0)):
+            for p in self._run(frame.crop(u0, v0, u1, v1), (u0, v0)):
                 if p.tag_id == tag_id:
                     found[tag_id] = p
         missing = set(self.sizes) - set(found)
         if missing:
             self.full_searches += 1
-            for p in self._run(gray, (0, 0)):
+            for p in self._run(frame.full(), (0, 0)):
                 if p.tag_id in missing and p.tag_id not in found:
                     found[p.tag_id] = p
         self._last = {i: p.corners_px for i, p in found.items()}
@@ -132,25 +128,5 @@ class TagTracker:
                     continue
                 corners = np.asarray(d.corners, float) + (du, dv)
                 R, t = np.asarray(d.pose_R, float), np.asarray(d.pose_t, float).ravel()
-                if self.dist is not None:
-                    R, t = self._pnp(corners, size, R, t)
                 out.append(TagPose(int(d.tag_id), R, t, corners, float(d.decision_margin)))
         return out
-
-    def _pnp(self, corners: np.ndarray, size: float, R0: np.ndarray, t0: np.ndarray):
-        """Pose with the lens distortion, refined from the distortion-free estimate."""
-        rvec0, _ = cv2.Rodrigues(R0)
-        ok, rvec, tvec = cv2.solvePnP(
-            _UNIT_CORNERS * size,
-            corners.reshape(-1, 1, 2),
-            self.K,
-            self.dist,
-            rvec=rvec0.copy(),
-            tvec=t0.reshape(3, 1).copy(),
-            useExtrinsicGuess=True,
-            flags=cv2.SOLVEPNP_ITERATIVE,
-        )
-        if not ok:
-            return R0, t0
-        R, _ = cv2.Rodrigues(rvec)
-        return R, tvec.ravel()

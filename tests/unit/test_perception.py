@@ -121,16 +121,6 @@ def test_frame_without_tags_is_invalid_not_an_error(cfg):
     assert not s.plate_valid and not s.puck_valid and s.capture_stamp_ns == 5
 
 
-def test_distortion_path_gives_the_same_pose_as_the_pinhole_path(cfg, renderer):
-    """With negligible distortion the PnP refinement must agree with the library pose (corner order)."""
-    K = camera_matrix(cfg)
-    img = renderer.render((5 * DEG, -4 * DEG, 0.01), (0.05, 0.0))
-    plain = Estimator(cfg, K).process(img, 0)
-    tiny = Estimator(cfg, K, np.array([1e-9, 0, 0, 0, 0])).process(img, 0)
-    assert np.allclose(plain.plate_rpy_rad, tiny.plate_rpy_rad, atol=0.2 * DEG)
-    assert np.allclose(plain.puck_xy_m, tiny.puck_xy_m, atol=0.001)
-
-
 def test_ray_cast_recovers_a_point_on_a_tilted_plane(cfg):
     K = camera_matrix(cfg)
     R_cam_plate = np.diag([1.0, -1.0, -1.0]) @ rotation(0.1, -0.05, 0.2)
@@ -151,3 +141,28 @@ def test_velocity_filter_converges_and_restarts_after_a_gap():
     assert np.allclose(v, (0.2, -0.1), atol=1e-3)
     assert np.allclose(f.update(t_ns + int(1e9), (0.0, 0.0)), (0.0, 0.0))  # 1 s gap: no fake velocity
     assert np.allclose(f.update(t_ns + int(1e9), (5.0, 5.0)), (0.0, 0.0))  # a repeated stamp is ignored
+
+
+def test_lens_distortion_from_the_calibration_is_undone(cfg, renderer):
+    """Frames through a barrel-distorting lens: right with the calibration's distortion, worse without."""
+    K = camera_matrix(cfg)
+    dist = np.array([-0.18, 0.06, 0.0, 0.0, 0.0])
+    h, w = cfg.camera.height, cfg.camera.width
+    # where each pixel of the distorted image looks in the ideal pinhole image
+    uv = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1).reshape(
+        -1, 1, 2
+    )
+    ideal = cv2.undistortPoints(uv, K, dist, P=K).reshape(h, w, 2).astype(np.float32)
+    traj = trajectory(30, seed=4)
+    with_dist, without = Estimator(cfg, K, dist), Estimator(cfg, K)
+    err_with, err_without, tilt_with = [], [], []
+    for i, (rpy, xy, _) in enumerate(traj):
+        img = cv2.remap(renderer.render(rpy, xy), ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR)
+        a, b = with_dist.process(img, i), without.process(img, i)
+        assert a.plate_valid and a.puck_valid
+        err_with.append(np.hypot(*(np.array(a.puck_xy_m) - xy)))
+        tilt_with.append(np.degrees(np.abs(np.array(a.plate_rpy_rad) - rpy)))
+        if b.puck_valid:
+            err_without.append(np.hypot(*(np.array(b.puck_xy_m) - xy)))
+    assert np.mean(err_with) < 0.003 and np.mean(tilt_with) < 0.5
+    assert not err_without or np.mean(err_without) > 2 * np.mean(err_with)
