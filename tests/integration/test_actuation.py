@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import pytest
 
 from shared import schemas
@@ -32,12 +33,17 @@ class Watch:
         from shared.bus import Subscriber
 
         self.log: dict[str, list] = {n: [] for n in names}
+        self.full: dict[str, object] = {}  # the newest message with its bulk data (frames)
         self._lock = threading.Lock()
         self.subs = {n: Subscriber(session, n, rig, on_msg=lambda m, n=n: self._add(n, m)) for n in names}
 
     def _add(self, name, msg):
+        t = time.monotonic()
+        if isinstance(getattr(msg, "data", None), bytes):  # keep megabyte frames out of the log
+            self.full[name] = msg
+            msg = msgspec.structs.replace(msg, data=b"")
         with self._lock:
-            self.log[name].append((time.monotonic(), msg))
+            self.log[name].append((t, msg))
 
     def items(self, name, since=0.0):
         with self._lock:
