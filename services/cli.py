@@ -24,6 +24,7 @@ app = typer.Typer(
 _AREAS = (
     "services.sim.cli",  # sim run, sim serve
     "services.learner.cli",  # bench planner, learner
+    "services.learner.service_cli",  # learner (the service)
     "services.trainer_cli",  # train, report
     "services.bustools",  # router, topics, echo, hz, pub
     "services.perception.cli",  # perception

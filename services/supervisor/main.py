@@ -1,0 +1,486 @@
+"""The supervisor service: run lifecycle, schedules, evaluation, faults, watchdogs and run records.
+
+Thin wiring around the pure parts (``lifecycle``, ``watchdog``, ``records``,
+``schedules``/``curriculum``/``evaluation``). One thread does everything, in
+this order every few milliseconds:
+
+1. answer requests on the queryable ``softstewart/<rig>/supervisor/rpc``
+   (JSON ``{"op": ...}``: start, status, pause, resume, stop, eval, fault,
+   config, services), each with a reply ``{"ok": bool, ...}``;
+2. turn liveliness changes of the watched services into pause/resume;
+3. count one control step per learner Command (while training or
+   evaluating) and apply what the schedule asks at that step: a new setpoint,
+   a fault, an evaluation leg (with a puck release on the sim, an operator
+   Alert on the lab rig), the end of training, the stop; every step is also a
+   recorded transition;
+4. publish Schedule and Setpoint on every change and at ``supervisor.schedule_hz``.
+
+Why count commands rather than keep a clock: a step is then exactly one
+action the learner took, so a learner that dies, stalls or is paused adds no
+steps, the schedule never runs ahead of the collected experience, and the
+recorded transitions line up with the steps one for one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import tempfile
+import threading
+import time
+from collections import OrderedDict, deque
+from pathlib import Path
+from typing import Any
+
+from services.supervisor.lifecycle import OPERATOR, Effect, Lifecycle, LifecycleError
+from services.supervisor.records import RunRecorder, TransitionAssembler, check_run_id, new_run_id
+from services.supervisor.watchdog import Watchdog
+from shared import schemas as s
+from shared.config import Config, ConfigError, load_config, replace, to_toml
+from shared.observation import observation, usable
+
+log = logging.getLogger("softstewart.supervisor")
+
+ALGOS = ("mppi", "maxdiff", "sac", "pd")
+TASKS = ("center", "arbitrary")
+
+
+class RequestError(ValueError):
+    """A request the supervisor refuses; the message goes back to the caller."""
+
+
+def run_config(base: Config, req: dict) -> Config:
+    """The config of a new run from a start request (pure; raises RequestError).
+
+    preset ← ``preset`` (``paper`` = the task's own Table II preset) or ``task``;
+    then the TOML text ``config_toml``; then ``overrides``; ``algo`` and ``task``
+    win. Where the service keeps runs and which services it watches stay the
+    service's own.
+    """
+    algo, task, preset = req.get("algo"), req.get("task"), req.get("preset")
+    if algo is not None and algo not in ALGOS:
+        raise RequestError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
+    if task is not None and task not in TASKS:
+        raise RequestError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    if preset in (None, "", "paper"):
+        preset = task or base.task.name
+    over = dict(req.get("overrides") or {})
+    if not isinstance(over, dict):
+        raise RequestError("overrides must be an object of dotted keys")
+    if algo is not None:
+        over["learner.algo"] = algo
+    path = None
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            if req.get("config_toml"):
+                path = Path(tmp) / "run.toml"
+                path.write_text(str(req["config_toml"]))
+            cfg = load_config(preset, path, over)
+    except ConfigError as e:
+        raise RequestError(str(e)) from None
+    if task is not None and cfg.task.name != task:
+        raise RequestError(f"task {task!r} contradicts preset {preset!r}, whose task is {cfg.task.name!r}")
+    try:
+        return replace(
+            cfg,
+            **{
+                "bus.rig": base.bus.rig,
+                "bus.connect": list(base.bus.connect),
+                "supervisor.runs_dir": base.supervisor.runs_dir,
+                "supervisor.watched": list(base.supervisor.watched),
+                "supervisor.liveness_grace_s": base.supervisor.liveness_grace_s,
+            },
+        )
+    except ConfigError as e:
+        raise RequestError(str(e)) from None
+
+
+class SupervisorService:
+    def __init__(self, cfg: Config, session, *, stop: threading.Event | None = None, is_sim: bool | None = None):
+        from shared.bus import Publisher, Subscriber
+        from shared.topics import liveliness_key, query_key
+
+        self.cfg = cfg
+        self.session = session
+        self.stop = stop or threading.Event()
+        rig = cfg.bus.rig
+        self.rig = rig
+        # on the sim the puck can be put down by software; on the lab rig only by a person
+        self.is_sim = is_sim
+        self.queryable = session.declare_queryable(query_key(rig))
+        self._commands: queue.Queue = queue.Queue(maxsize=100_000)
+        self._states: OrderedDict[int, s.State] = OrderedDict()
+        self._states_lock = threading.Lock()
+        self.sub_cmd = Subscriber(session, "command", rig, on_msg=self._on_command)
+        self.sub_state = Subscriber(session, "state", rig, on_msg=self._on_state)
+        self.sub_stats = Subscriber(session, "learner_stats", rig)
+        self.sub_telemetry = Subscriber(session, "telemetry", rig)
+        self._alerts: dict[str, dict] = {}
+        self._alerts_lock = threading.Lock()
+        self.sub_alert = Subscriber(session, "alert", rig, on_msg=self._on_alert)
+        self.pub_schedule = Publisher(session, "schedule", rig)
+        self.pub_setpoint = Publisher(session, "setpoint", rig)
+        self.pub_fault = Publisher(session, "fault", rig)
+        self.pub_event = Publisher(session, "run_event", rig)
+        self.pub_release = Publisher(session, "release", rig)
+        self.pub_alert = Publisher(session, "alert", rig)
+        self._live: queue.Queue = queue.Queue()
+        self.alive: set[str] = set()
+        self._live_sub = session.liveliness().declare_subscriber(
+            liveliness_key(rig, "*"), self._on_liveliness, history=True
+        )
+        self.watchdog = Watchdog(cfg.supervisor.watched, cfg.supervisor.liveness_grace_s, time.monotonic())
+        self.run: Lifecycle | None = None
+        self.recorder: RunRecorder | None = None
+        self.assembler: TransitionAssembler | None = None
+        self._next_publish = 0.0
+        self._last_stats_seq = -1
+        self._pending_fault_step: dict[int, str] = {}
+        self.lost_log: deque[dict] = deque(maxlen=100)
+
+    # -- zenoh callbacks: hand over only --------------------------------------------------------
+    def _on_command(self, msg: s.Command) -> None:
+        try:
+            self._commands.put_nowait(msg)
+        except queue.Full:
+            pass
+
+    def _on_state(self, msg: s.State) -> None:
+        with self._states_lock:
+            self._states[msg.seq] = msg
+            while len(self._states) > 256:
+                self._states.popitem(last=False)
+
+    def _on_alert(self, msg: s.Alert) -> None:
+        if msg.level in ("warning", "error"):
+            with self._alerts_lock:
+                self._alerts[msg.source] = {"level": msg.level, "message": msg.message, "stamp_ns": msg.stamp_ns}
+
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._live.put((name, sample.kind == zenoh.SampleKind.PUT))
+
+    # -- the loop --------------------------------------------------------------------------------
+    def serve(self) -> None:
+        try:
+            while not self.stop.is_set():
+                self._handle_queries()
+                self._handle_liveliness()
+                n = self._handle_commands(wait_s=0.005)
+                self._record_stats()
+                now = time.monotonic()
+                if n or now >= self._next_publish:
+                    self._publish_schedule()
+                    self._next_publish = now + 1.0 / self.cfg.supervisor.schedule_hz
+        finally:
+            if self.run is not None and self.run.phase not in ("stopped", "idle"):
+                self._apply(self.run.stop("supervisor shut down"))
+                self._publish_schedule()
+            self._close_recorder()
+
+    def close(self) -> None:
+        for x in (self.sub_cmd, self.sub_state, self.sub_stats, self.sub_telemetry, self.sub_alert):
+            x.close()
+        for p in (self.pub_schedule, self.pub_setpoint, self.pub_fault, self.pub_event, self.pub_release,
+                  self.pub_alert):
+            p.close()
+        for h in (self.queryable, self._live_sub):
+            try:
+                h.undeclare()
+            except Exception:
+                pass
+
+    # -- liveliness ------------------------------------------------------------------------------
+    def _handle_liveliness(self) -> None:
+        changed = False
+        while True:
+            try:
+                name, up = self._live.get_nowait()
+            except queue.Empty:
+                break
+            (self.alive.add if up else self.alive.discard)(name)
+            changed = True
+        now = time.monotonic()
+        due = self.watchdog.next_deadline_s()
+        if not changed and (due is None or now < due):
+            return
+        for v in self.watchdog.observe(self.alive, now):
+            reason = f"service:{v.service}"
+            self.lost_log.append({"kind": v.kind, "service": v.service, "t_unix_s": time.time()})
+            if v.kind == "lost":
+                self.pub_alert.put(s.Alert(source="supervisor", level="warning",
+                                           message=f"{v.service} is gone; the run pauses until it returns"))
+                if self.run is not None and self.run.phase not in ("stopped",):
+                    self._event("service_lost", {"service": v.service})
+                    self._apply(self.run.pause(reason))
+            else:
+                if self.run is not None and self.run.phase not in ("stopped",):
+                    self._event("service_back", {"service": v.service, "absent_s": round(v.absent_s, 3)})
+                    self._apply(self.run.resume(reason))
+
+    # -- steps -----------------------------------------------------------------------------------
+    def _state_for(self, cmd: s.Command) -> s.State | None:
+        with self._states_lock:
+            st = self._states.get(cmd.state_seq)
+        return st if st is not None else self.sub_state.latest()
+
+    def _handle_commands(self, wait_s: float) -> int:
+        n = 0
+        try:
+            cmd = self._commands.get(timeout=wait_s)
+        except queue.Empty:
+            return 0
+        while cmd is not None:
+            self._on_step(cmd)
+            n += 1
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                cmd = None
+        return n
+
+    def _on_step(self, cmd: s.Command) -> None:
+        run = self.run
+        if run is None or cmd.source != "learner" or run.phase not in ("train", "eval"):
+            return
+        st = self._state_for(cmd)
+        sp, _, _ = run.setpoint()
+        step, train_step, phase = run.step, run.train_step, run.phase
+        alpha = run.schedule_fields()["alpha"]
+        puck = st.puck_xy_m if usable(st) else None
+        if usable(st):
+            extra = {"train_step": train_step, "alpha": alpha}
+            row = self.assembler.add(
+                step, phase, observation(st, sp), cmd.action, state_seq=cmd.state_seq,
+                capture_ns=cmd.state_capture_ns, command_stamp_ns=cmd.stamp_ns, extra=extra,
+            )
+            self._record_transition(row)
+        else:
+            self._record_transition(self.assembler.cut())
+        self._apply(run.on_step(puck, cmd.action))
+
+    def _record_transition(self, row: dict | None) -> None:
+        if row is None or self.recorder is None:
+            return
+        self.recorder.transition(row)
+        if row["phase"] == "train" and row["reward"] is not None:
+            ts = row["train_step"]
+            line = {
+                "step": ts,
+                "reward": row["reward"],
+                "puck_xy_m": row["next_obs"][0:2],
+                "setpoint_xy_m": row["setpoint_xy_m"],
+                "action": row["action"],
+                "alpha": row["alpha"],
+            }
+            kind = self._pending_fault_step.pop(ts, None)
+            if kind is not None:
+                line["fault"] = kind
+            self.recorder.metrics(line)
+
+    def _record_stats(self) -> None:
+        st = self.sub_stats.latest()
+        if st is None or st.seq == self._last_stats_seq or self.recorder is None:
+            return
+        self._last_stats_seq = st.seq
+        self.recorder.learner(s.to_dict(st))
+
+    # -- effects ---------------------------------------------------------------------------------
+    def _event(self, kind: str, data: dict | None = None) -> None:
+        run = self.run
+        step = run.step if run is not None else 0
+        data = data or {}
+        if self.recorder is not None:
+            self.recorder.event(kind, step, **data)
+        self.pub_event.put(
+            s.RunEvent(run_id=run.run_id if run else "", kind=kind, step=step,
+                       detail=json.dumps(data, default=str)[:2000])
+        )
+
+    def _sim_present(self) -> bool:
+        return self.is_sim if self.is_sim is not None else "sim" in self.alive
+
+    def _apply(self, effects: list[Effect]) -> None:
+        for e in effects:
+            data = dict(e.data)
+            if e.kind == "eval_end":
+                summary = data.pop("summary")
+                if self.recorder is not None:
+                    path = self.recorder.evaluation(summary)
+                    data["file"] = path.name
+                data.update({k: summary.get(k) for k in ("mean_error_m", "std_error_m", "mse_m2", "n_segments")})
+            if self.recorder is not None:
+                self.recorder.event(e.kind, e.step, **data)
+            self.pub_event.put(s.RunEvent(run_id=self.run.run_id, kind=e.kind, step=e.step,
+                                          detail=json.dumps(data, default=str)[:2000]))
+            if e.kind == "setpoint":
+                self._publish_setpoint()
+            elif e.kind == "fault":
+                self.pub_fault.put(s.Fault(kind=data["kind"]))
+                self._pending_fault_step[self.run.train_step] = data["kind"]
+                log.info("fault %s injected at step %d", data["kind"], e.step)
+            elif e.kind == "eval_segment":
+                rel = data.get("release_xy_m")
+                if rel is not None:
+                    if self._sim_present():
+                        self.pub_release.put(s.Release(run_id=self.run.run_id, xy_m=(rel[0], rel[1])))
+                    else:
+                        self.pub_alert.put(s.Alert(
+                            source="supervisor", level="info",
+                            message=f"evaluation leg {data['index']}: please put the puck at rest at "
+                                    f"({100 * rel[0]:.1f}, {100 * rel[1]:.1f}) cm; evaluating from where it is",
+                        ))
+                self._publish_setpoint()
+            elif e.kind in ("pause", "resume"):
+                if self.assembler is not None:
+                    self._record_transition(self.assembler.cut())
+            elif e.kind == "stop":
+                if self.assembler is not None:
+                    self._record_transition(self.assembler.cut())
+                self._publish_schedule()
+                self._close_recorder()
+            self._next_publish = 0.0  # publish the new schedule at once
+
+    def _publish_setpoint(self) -> None:
+        if self.run is None:
+            return
+        xy, phase, index = self.run.setpoint()
+        self.pub_setpoint.put(s.Setpoint(xy_m=(xy[0], xy[1]), phase=phase, index=index))
+
+    def _publish_schedule(self) -> None:
+        if self.run is None:
+            self.pub_schedule.put(s.Schedule(phase="idle", learning=False))
+            return
+        self.pub_schedule.put(s.Schedule(**self.run.schedule_fields()))
+        if self.run.phase != "stopped":
+            self._publish_setpoint()
+
+    def _close_recorder(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close(status=self.run.phase if self.run else "stopped")
+            self.recorder = None
+
+    # -- requests --------------------------------------------------------------------------------
+    def _handle_queries(self) -> None:
+        while True:
+            q = self.queryable.try_recv()
+            if q is None:
+                return
+            try:
+                try:
+                    req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+                    if not isinstance(req, dict):
+                        raise RequestError("a request is a JSON object with an 'op'")
+                    rep = {"ok": True, **self.handle(req)}
+                except (RequestError, LifecycleError, ValueError, FileExistsError) as e:
+                    rep = {"ok": False, "error": str(e)}
+                except Exception as e:  # never let a bad request kill the supervisor
+                    log.exception("request failed")
+                    rep = {"ok": False, "error": f"internal error: {e!r}"}
+                q.reply(q.key_expr, json.dumps(rep, default=str).encode())
+            finally:
+                q.drop()
+
+    def _check_run_id(self, req: dict) -> Lifecycle:
+        rid = req.get("run_id")
+        if self.run is None:
+            if rid:
+                raise RequestError(f"unknown run id {rid!r}: no run has been started on this supervisor")
+            raise RequestError("no run: start one with `softstewart run start`")
+        if rid and rid != self.run.run_id:
+            raise RequestError(f"unknown run id {rid!r}; the current run is {self.run.run_id!r}")
+        return self.run
+
+    def handle(self, req: dict) -> dict[str, Any]:
+        op = req.get("op")
+        if op == "start":
+            return self._start(req)
+        if op == "status":
+            if self.run is None and not req.get("run_id"):
+                return {"state": "idle", "step": 0, "run_id": None, "alive": sorted(self.alive)}
+            run = self._check_run_id(req)
+            return {**run.status(), "alive": sorted(self.alive), "dir": str(self.run_dir(run.run_id))}
+        if op == "pause":
+            self._apply(self._check_run_id(req).pause(OPERATOR))
+            return self.run.status()
+        if op == "resume":
+            self._apply(self._check_run_id(req).resume(OPERATOR))
+            return self.run.status()
+        if op == "stop":
+            self._apply(self._check_run_id(req).stop(OPERATOR))
+            return self.run.status()
+        if op == "eval":
+            self._apply(self._check_run_id(req).begin_eval())
+            return self.run.status()
+        if op == "fault":
+            kind = req.get("kind")
+            if kind not in ("buckle", "break", "clear"):
+                raise RequestError(f"unknown fault {kind!r}; choose buckle, break or clear")
+            if self.run is not None and self.run.phase not in ("stopped", "idle"):
+                self._apply(self.run.fault(kind))
+            else:
+                self.pub_fault.put(s.Fault(kind=kind))
+            return {"fault": kind, "step": self.run.step if self.run else 0}
+        if op == "config":
+            rid = req.get("run_id")
+            if self.run is not None and rid in (None, self.run.run_id):
+                return {"run_id": self.run.run_id, "toml": to_toml(self.run.cfg)}
+            if rid:
+                check_run_id(rid)
+                p = self.run_dir(rid) / "config.toml"
+                if p.is_file():
+                    return {"run_id": rid, "toml": p.read_text()}
+            raise RequestError(f"unknown run id {rid!r}")
+        if op == "services":
+            with self._alerts_lock:
+                alerts = dict(self._alerts)
+            st = self.sub_stats.latest()
+            tel = self.sub_telemetry.latest()
+            return {
+                "alive": sorted(self.alive),
+                "watched": list(self.cfg.supervisor.watched),
+                "lost": sorted(self.watchdog.lost),
+                "last_error": {k: v["message"] for k, v in alerts.items()},
+                "learner_stats": s.to_dict(st) if st is not None else None,
+                "telemetry": s.to_dict(tel) if tel is not None else None,
+                "run": self.run.status() if self.run is not None else None,
+            }
+        raise RequestError(f"unknown op {op!r}; one of start, status, pause, resume, stop, eval, fault, config, "
+                           "services")
+
+    def run_dir(self, run_id: str) -> Path:
+        return Path(self.cfg.supervisor.runs_dir) / run_id
+
+    def _start(self, req: dict) -> dict:
+        if self.run is not None and self.run.phase not in ("stopped", "idle"):
+            raise RequestError(f"run {self.run.run_id} is {self.run.phase}; stop it before starting another")
+        cfg = run_config(self.cfg, req)
+        run_id = req.get("run_id") or new_run_id(cfg.learner.algo, cfg.task.name)
+        try:
+            check_run_id(run_id)
+        except ValueError as e:
+            raise RequestError(str(e)) from None
+        eval_steps = req.get("eval_steps") or cfg.supervisor.eval_steps_per_setpoint or None
+        try:
+            run = Lifecycle(run_id, cfg, eval_after_train=cfg.supervisor.eval_after_train,
+                            eval_steps_per_setpoint=eval_steps)
+        except ValueError as e:
+            raise RequestError(str(e)) from None
+        recorder = RunRecorder(cfg.supervisor.runs_dir, run_id, cfg, {
+            "algo": cfg.learner.algo, "task": cfg.task.name, "preset": cfg.preset, "rig": self.rig,
+            "eval_steps_per_setpoint": eval_steps, "request": {k: v for k, v in req.items() if k != "op"},
+        })
+        self._close_recorder()
+        self.run, self.recorder = run, recorder
+        self.assembler = TransitionAssembler(cfg.reward)
+        self._pending_fault_step = {}
+        # services already missing pause the run from its first step
+        for name in self.watchdog.lost:
+            run.pause(f"service:{name}")
+        self._apply(run.start())
+        self._publish_schedule()
+        log.info("run %s started (%s, %s) in %s", run_id, cfg.learner.algo, cfg.task.name, recorder.dir)
+        return {"run_id": run_id, "dir": str(recorder.dir), "state": run.phase, "step": run.step}

@@ -1,0 +1,82 @@
+"""The learner service's pure decisions: when to act, what a transition is, latency figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.learner.service import LatencyStats, LearnerError, TransitionChain, decide, find_checkpoint
+from shared import schemas as s
+from shared.config import RewardConfig
+from shared.reward import reward_from_obs
+
+GOOD = s.State(seq=5, puck_xy_m=(0.05, -0.02), puck_vel_mps=(0.1, 0.0), plate_rpy_rad=(0.01, 0.0, 0.0),
+               puck_valid=True, plate_valid=True)
+SP = s.Setpoint(xy_m=(0.02, 0.03))
+TRAIN = s.Schedule(run_id="r", phase="train", learning=True, alpha=0.07)
+
+
+def test_acts_on_a_fresh_valid_state_with_the_papers_observation():
+    d = decide(GOOD, SP, TRAIN, last_state_seq=4, run_id="r")
+    assert d.act and d.explore and d.alpha == pytest.approx(0.07)
+    assert d.obs.tolist() == [0.05, -0.02, 0.1, 0.0, 0.01, 0.0, 0.0, 0.02, 0.03]
+
+
+def test_evaluation_acts_without_exploration_or_entropy():
+    d = decide(GOOD, SP, s.Schedule(run_id="r", phase="eval", learning=False, alpha=0.1), last_state_seq=None,
+               run_id="r")
+    assert d.act and not d.explore and d.alpha == 0.0
+
+
+@pytest.mark.parametrize(
+    "state,setpoint,schedule,last_seq,run_id,reason",
+    [
+        (GOOD, SP, None, None, "r", "no_schedule"),
+        (GOOD, SP, s.Schedule(run_id="r", phase="paused"), None, "r", "not_running"),
+        (GOOD, SP, s.Schedule(run_id="r", phase="stopped"), None, "r", "not_running"),
+        (GOOD, SP, TRAIN, None, None, "no_agent"),
+        (GOOD, SP, TRAIN, None, "other", "no_agent"),
+        (GOOD, None, TRAIN, None, "r", "no_setpoint"),
+        (None, SP, TRAIN, None, "r", "stale_state"),
+        (s.State(seq=6, puck_valid=False, plate_valid=True), SP, TRAIN, None, "r", "invalid_state"),
+        (s.State(seq=6, puck_xy_m=(float("nan"), 0.0), puck_valid=True, plate_valid=True), SP, TRAIN, None, "r",
+         "invalid_state"),
+        (GOOD, SP, TRAIN, 5, "r", "stale_state"),  # the same estimate as last period
+    ],
+)
+def test_holds_instead_of_acting_on_stale_or_invalid_input(state, setpoint, schedule, last_seq, run_id, reason):
+    d = decide(state, setpoint, schedule, last_state_seq=last_seq, run_id=run_id)
+    assert not d.act and d.reason == reason
+
+
+def test_transitions_chain_consecutive_training_steps_and_break_on_holds_and_eval():
+    ch = TransitionChain(RewardConfig())
+    o0 = np.array([0.05, 0, 0, 0, 0, 0, 0, 0, 0.0])
+    o1 = np.array([0.04, 0, -0.1, 0, 0, 0, 0, 0.1, 0.0])  # the setpoint moved meanwhile
+    assert ch.step(o0, [0.2, 0.1], learn=True) is None
+    obs, act, r, nxt = ch.step(o1, [0.0, 0.0], learn=True)
+    assert obs is o0 and act.tolist() == [0.2, 0.1]
+    assert nxt[0] == 0.04 and nxt[7:9].tolist() == [0.0, 0.0]  # learned under the setpoint aimed at
+    assert r == pytest.approx(reward_from_obs(nxt, [0.2, 0.1]))
+    ch.cut()
+    assert ch.step(o0, [0, 0], learn=True) is None
+    assert ch.step(o1, [0, 0], learn=False) is None  # evaluation steps are not learned from
+    assert ch.step(o0, [0, 0], learn=True) is None
+
+
+def test_latency_percentiles():
+    st = LatencyStats()
+    assert st.percentiles() == (0.0, 0.0)
+    for ms in range(1, 101):
+        st.add_plan(float(ms))
+    p50, p99 = st.percentiles()
+    assert p50 == pytest.approx(50.5) and 98 < p99 <= 100
+
+
+def test_resume_needs_a_learner_checkpoint(tmp_path):
+    with pytest.raises(LearnerError, match="no learner checkpoint"):
+        find_checkpoint(tmp_path)
+    (tmp_path / "learner").mkdir()
+    (tmp_path / "learner" / "learner.json").write_text("{}")
+    (tmp_path / "learner" / "agent.pt").write_bytes(b"")
+    assert find_checkpoint(tmp_path) == tmp_path / "learner"  # a run directory works too
