@@ -114,6 +114,7 @@ class TaskConfig(_Section):
     eval_protocol: Literal["corners", "grid"] = "corners"
     eval_grid_points: PosInt = 98
     eval_wall_margin_m: NonNegFloat = 0.005  # evaluation points keep this clear of the wall (beyond the puck radius)
+    eval_level_s: NonNegFloat = 1.0  # before each evaluation release: zero command this long, so the plate starts level
 
 
 class PuckConfig(_Section):
