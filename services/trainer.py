@@ -473,9 +473,13 @@ class Trainer:
         puck = self.puck_xy
         done = 0
         err: deque[float] = deque(maxlen=200)
+        level_steps = int(round(self.cfg.task.eval_level_s * self.cfg.task.control_hz))
         try:
             for k, seg in enumerate(segs):
                 if seg.release_xy_m is not None:
+                    # the paper releases the puck on a level plate: hold a zero command first
+                    for _ in range(level_steps):
+                        obs = _check_obs(self.env.step(np.zeros(2))[0], f"evaluation levelling {k}")
                     out = self.env.release(*seg.release_xy_m)
                     puck = seg.release_xy_m
                     if isinstance(out, tuple) and len(out) == 2:  # (obs, info)

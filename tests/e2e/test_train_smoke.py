@@ -145,6 +145,8 @@ def test_fresh_run_writes_log_checkpoints_and_evaluation(tmp_path):
         assert z["paths_xy_m"].shape == (6, 6, 2)  # start + 5 steps
         # each corner segment starts from its release point
         assert np.allclose(z["paths_xy_m"][:, 0], np.array(t.env.releases))
+    # before each release the plate is levelled for eval_level_s (1 s at 10 Hz) with a zero command
+    assert t.env.n == 100 + 6 * (10 + 5)
 
 
 def test_resume_continues_the_run(tmp_path):
