@@ -36,7 +36,7 @@ from services.sim.physics import Rig
 from services.sim.puck import corner_xy, inside
 from shared.config import Config
 from shared.kinematics import hexagon_apothem
-from shared.reward import reward, reward_from_obs
+from shared.reward import reward
 
 FAULTS = ("buckle", "break", "wear", "clear")
 
@@ -116,9 +116,17 @@ class SoftStewartEnv(gym.Env):
         self.measurement.record(tr.t_s, tr.puck_xy_m, tr.plate_rpy_rad)
         self.steps += 1
         obs = self._observe()
-        r = reward_from_obs(obs.astype(float), applied, self.cfg.reward)
+        t = self.rig.truth()
+        # the reward the agent gets (measured state) and the true one, in one batched call
+        r, r_true = reward(
+            np.array([obs[0:2], t.puck_xy_m]),
+            np.array([obs[2:4], t.puck_vel_mps]),
+            self.setpoint_xy_m,
+            applied,
+            self.cfg.reward,
+        )
         self._last_action = applied
-        return obs, float(r), False, False, self._info(applied)
+        return obs, float(r), False, False, self._info(applied, t, float(r_true))
 
     def _observe(self) -> np.ndarray:
         m = self.measurement.read(self.rig.t_s)
@@ -127,9 +135,13 @@ class SoftStewartEnv(gym.Env):
         obs[7:] = self.setpoint_xy_m
         return np.clip(obs, self._obs_lo, self._obs_hi)
 
-    def _info(self, applied: np.ndarray) -> dict:
-        t = self.rig.truth()
-        err = float(np.hypot(*(t.puck_xy_m - self.setpoint_xy_m)))
+    def _info(self, applied: np.ndarray, t=None, r_true: float | None = None) -> dict:
+        if t is None:
+            t = self.rig.truth()
+        if r_true is None:
+            r_true = reward(t.puck_xy_m, t.puck_vel_mps, self.setpoint_xy_m, applied, self.cfg.reward)
+        d = t.puck_xy_m - self.setpoint_xy_m
+        err = math.hypot(d[0], d[1])
         return {
             "t_s": t.t_s,
             "step": self.steps,
@@ -139,7 +151,7 @@ class SoftStewartEnv(gym.Env):
             "plate_z_m": t.plate_z_m,
             "setpoint_xy_m": self.setpoint_xy_m.copy(),
             "error_m": err,
-            "reward_true": reward(t.puck_xy_m, t.puck_vel_mps, self.setpoint_xy_m, applied, self.cfg.reward),
+            "reward_true": r_true,
             "action_applied": np.asarray(applied, float),
             "tilt_cmd_rad": self.chain.tilt_rad.copy(),
             "goal_ticks": self.rig.goal_ticks.copy(),
@@ -156,6 +168,10 @@ class SoftStewartEnv(gym.Env):
         }
 
     # ----- beyond gymnasium -------------------------------------------------------------------
+
+    def observe(self) -> np.ndarray:
+        """The observation as of now (what the last step returned, with the current setpoint)."""
+        return self._observe()
 
     def set_setpoint(self, x: float, y: float) -> None:
         """Where the puck should be (plate frame, m); appears as obs[7:9] from the next observation."""

@@ -400,11 +400,12 @@ class Rig:
             eff = hsa.effective_lengths(rest, self.buckled, sc) + self._buckle_noise_m
         else:
             eff = hsa.effective_lengths(rest, self.buckled, sc)
+        cut = self.broken_stiffness < 1.0
         key = (
             self.wear,
             self.buckled.tobytes(),
             self.broken_stiffness.tobytes(),
-            self._in_tension.tobytes(),
+            (self._in_tension & cut).tobytes(),  # only a cut strut cares which way it is loaded
             self._torque.tobytes(),
         )
         if key != self._weights_key:
@@ -436,11 +437,11 @@ class Rig:
         puck = self.puck
         xs: list[float] = []
         ys: list[float] = []
-        if puck.can_skip(float(np.max(np.hypot(gx, gy) / gn))):
+        if puck.can_skip(float(np.max((gx * gx + gy * gy) / (gn * gn))) ** 0.5):
             xy = np.broadcast_to(np.array([puck.x, puck.y]), (n, 2))
         else:
-            puck.advance(gx.tolist(), gy.tolist(), gn.tolist(), xs, ys)
-            xy = np.column_stack([xs, ys])
+            puck.advance(gx, gy, gn, xs, ys)
+            xy = np.array((xs, ys)).T
 
         # commit state
         self.pos_ticks = pos[-1]
@@ -450,7 +451,10 @@ class Rig:
         self._k += n
         self.buckled = hsa.update_buckled(rest[-1], self.buckled, sc)
         self._update_loads(rest[-1], weights, n * self.h)
-        return RigTrace(t0 + self._times(n), xy, np.column_stack([roll, pitch, yaw]))
+        rpy = np.empty((n, 3))
+        rpy[:, :2] = q[:, :2]
+        rpy[:, 2] = yaw
+        return RigTrace(t0 + self._times(n), xy, rpy)
 
     def _actual_lengths(self) -> np.ndarray:
         return self.L0 + self.J @ self.q

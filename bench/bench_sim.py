@@ -1,0 +1,101 @@
+"""Simulator throughput: control steps per second of one SoftStewartEnv at the centre task's 10 Hz.
+
+Each control step is 100 physics substeps at 1 kHz plus the actuation chain,
+the measurement and the reward. Prints one JSON object: medians over
+several repeats of the env alone (smooth exploratory actions that keep the
+puck moving, walls included), of the rig alone (physics without chain,
+measurement or reward), and of the env closed-loop with the PD baseline.
+
+    .venv/bin/python bench/bench_sim.py [--steps 1000] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+
+def _actions(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)[:, None]
+    f = rng.uniform(0.02, 0.2, (1, 2))
+    return np.clip(0.6 * np.sin(2 * np.pi * f * t) + 0.2 * rng.standard_normal((n, 2)), -1, 1)
+
+
+def bench_env(cfg, steps: int) -> float:
+    from services.sim import SoftStewartEnv
+
+    env = SoftStewartEnv(cfg, seed=0, start_xy=(0.1, 0.05))
+    acts = _actions(steps)
+    t0 = time.perf_counter()
+    for a in acts:
+        env.step(a)
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_rig(cfg, steps: int) -> float:
+    from services.actuation.chain import CommandChain
+    from services.sim.physics import Rig
+
+    chain = CommandChain(cfg.actuation, cfg.geometry)
+    ticks = [chain.command_to_ticks(a, 0.1) for a in _actions(steps)]
+    rig = Rig(cfg, np.random.default_rng(0))
+    rig.place_puck((0.1, 0.05))
+    dt = 1.0 / cfg.task.control_hz
+    t0 = time.perf_counter()
+    for tk in ticks:
+        rig.set_goal_ticks(tk)
+        rig.step(dt)
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_pd(cfg, steps: int) -> float:
+    from services.learner.pd import PDController
+    from services.sim import SoftStewartEnv
+
+    env = SoftStewartEnv(cfg, seed=0)
+    env.release(*env.corner(0))
+    pd = PDController.from_config(cfg)
+    obs = env.observe()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        obs = env.step(pd.act(obs))[0]
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=1000, help="control steps per repeat")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+
+    from shared.config import load_config
+
+    cfg = load_config("center")
+    out: dict = {
+        "bench": "sim",
+        "control_hz": cfg.task.control_hz,
+        "physics_hz": cfg.sim.physics_hz,
+        "substeps_per_step": int(round(cfg.sim.physics_hz / cfg.task.control_hz)),
+        "steps_per_repeat": args.steps,
+        "repeats": args.repeats,
+    }
+    for name, fn in (("env", bench_env), ("rig", bench_rig), ("env_pd", bench_pd)):
+        fn(cfg, min(100, args.steps))  # warm-up
+        runs = [fn(cfg, args.steps) for _ in range(args.repeats)]
+        out[f"{name}_steps_per_s"] = round(statistics.median(runs), 1)
+        out[f"{name}_steps_per_s_all"] = [round(r, 1) for r in runs]
+    out["control_steps_per_s"] = out["env_steps_per_s"]
+    out["real_time_factor"] = round(out["env_steps_per_s"] / cfg.task.control_hz, 1)
+    out["target_steps_per_s"] = 1000
+    out["goal_steps_per_s"] = 5000
+    out["meets_target"] = out["env_steps_per_s"] >= 1000
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""`softstewart sim ...`: the simulated rig's commands.
+
+``sim_app`` is the ``sim`` sub-app; ``register(app)`` mounts it on the root.
+Other modules may add commands to ``sim_app`` (e.g. ``sim serve``). Heavy
+imports (numpy, gymnasium) happen inside the command bodies.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+sim_app = typer.Typer(
+    name="sim",
+    help="The simulated rig: run a controller against the physics, serve it as a fake rig.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+@sim_app.command(
+    "run",
+    # `--start X Y` takes two values while `--start corner` takes one: the second number arrives as
+    # an extra argument (also when negative), and leftovers are rejected below
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+)
+def run_cmd(
+    ctx: typer.Context,
+    controller: str = typer.Option(
+        "pd", "--controller", "-c", help="controller to run: pd (baseline) or level"
+    ),
+    setpoint: tuple[float, float] = typer.Option(
+        (0.0, 0.0), "--setpoint", help="where to hold the puck: X Y in metres, plate frame"
+    ),
+    seconds: float = typer.Option(30.0, "--seconds", "-s", help="sim time to run, seconds"),
+    start: str = typer.Option(
+        None,
+        "--start",
+        help="puck start: 'corner' (or corner0..corner5) or X Y in metres (default: the config's sim.start_xy_m)",
+    ),
+    seed: int = typer.Option(
+        None, "--seed", help="seed for the physics and the measurement noise (default: sim.seed)"
+    ),
+    preset: str = typer.Option("center", "--preset", help="config preset: center, arbitrary or cpu"),
+    config: Path = typer.Option(None, "--config", help="TOML config file on top of the preset"),
+    fault: str = typer.Option(None, "--fault", help="inject a fault half way: buckle, break or wear"),
+    as_json: bool = typer.Option(
+        False, "--json", help="print the result as one JSON object on the last line"
+    ),
+) -> None:
+    """Run a controller on the simulated rig and report how well it held the setpoint.
+
+    The mean error is over the last two thirds of the run (the first third is the approach).
+    """
+    from services.sim.env import FAULTS
+    from services.sim.run import CONTROLLERS, parse_start, run_controller
+    from shared.config import ConfigError, load_config
+
+    extra = list(ctx.args)
+    if controller not in CONTROLLERS:
+        _fail(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
+    if fault is not None and fault not in FAULTS:
+        _fail(f"unknown fault {fault!r}; choose one of {', '.join(f for f in FAULTS if f != 'clear')}")
+    try:
+        cfg = load_config(preset, config)
+    except ConfigError as e:
+        _fail(str(e))
+    start_xy = None
+    if start is not None:
+        words = [start]
+        if extra and not start.lower().startswith("corner") and "," not in start:
+            words.append(extra.pop(0))
+        try:
+            start_xy = parse_start(words, cfg)
+        except ValueError as e:
+            _fail(str(e))
+    if extra:
+        _fail(f"unexpected argument(s): {' '.join(extra)}")
+    try:
+        result = run_controller(cfg, controller, setpoint, start_xy, seconds, seed, fault=fault)
+    except ValueError as e:
+        _fail(str(e))
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(
+        f"{controller}: setpoint ({setpoint[0]:+.3f}, {setpoint[1]:+.3f}) m from "
+        f"({result['start_m'][0]:+.3f}, {result['start_m'][1]:+.3f}) m, {result['seconds']:.1f} s: "
+        f"mean error {100 * result['mean_error_m']:.2f} cm (last 2/3), max {100 * result['max_error_m']:.2f} cm, "
+        f"final {100 * result['final_error_m']:.2f} cm; {result['steps_per_s']:.0f} steps/s"
+    )
+
+
+def register(app: typer.Typer) -> None:
+    from services.sim.serve import add_serve_command  # `sim serve` lives with the servo emulator
+
+    add_serve_command(sim_app)
+    app.add_typer(sim_app, name="sim")
