@@ -86,6 +86,8 @@ class ActuationConfig(_Section):
     buckle_servo_ids: tuple[int, ...] = (1, 3, 5)  # three of six
     buckle_offset_rad: float = 240 * DEG  # paper: neutral points extended by 240°
     tick_limit: Annotated[int, Meta(gt=0, le=1_048_575)] = 16_384  # |goal - neutral| cap, ticks
+    status_timeout_ms: PosFloat = 50.0  # least wait for a servo's status packet (the SDK assumes a 16 ms USB latency)
+    bus_failures_to_fault: PosInt = 10  # consecutive failed bus reads/writes before torque off and a fault
 
 
 class RewardConfig(_Section):
@@ -261,6 +263,8 @@ class LearnerConfig(_Section):
     sac_gamma: UnitFloat = 0.99
     checkpoint_every_steps: PosInt = 1000
     threads: NonNegInt = 0  # torch intra-op threads; 0 leaves torch's default (one per core)
+    plan_workers: PosInt = 1  # CPU: threads the planner splits its samples over (>1: each single-threaded)
+    plan_chunk_rows: NonNegInt = 0  # CPU: rows a worker rolls out at a time (0: all of its block)
     sac_updates_per_step: PosInt = 1  # SAC gradient steps per environment step
 
 

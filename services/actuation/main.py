@@ -26,7 +26,6 @@ log = logging.getLogger("softstewart.actuation")
 
 LOOP_PERIOD_S = 0.005  # wake-up period when no command arrives: hold ramp, faults, telemetry
 HOLD_REWRITE_S = 0.5  # a level plate's goals are re-sent this often (a rebooted servo forgets them)
-BUS_FAILURES_TO_FAULT = 5  # consecutive bus failures before the service gives the servos up
 
 
 class Actuation:
@@ -116,7 +115,7 @@ class Actuation:
         self.counters["bus_errors"] += 1
         self._bus_failures += 1
         self.alert("error", what, now, key="bus")
-        if self._bus_failures >= BUS_FAILURES_TO_FAULT and not self.safety.faulted:
+        if self._bus_failures >= self.act.bus_failures_to_fault and not self.safety.faulted:
             self._enter_fault(f"servo bus failing: {what}", now)
 
     def _enter_fault(self, reason: str, now: float) -> None:
@@ -266,15 +265,19 @@ class Actuation:
     def run(self, stop: threading.Event) -> None:
         period_tel = 1.0 / self.act.telemetry_hz
         next_tel = self.clock()
-        decision = Decision(Mode.HOLD)
         while not stop.is_set():
             now = self.clock()
-            timeout = max(0.0, min(LOOP_PERIOD_S, next_tel - now))
-            if self._wake.wait(timeout):
+            if self._wake.wait(max(0.0, min(LOOP_PERIOD_S, next_tel - now))):
                 self._wake.clear()
             now = self.clock()
+            writes = self.counters["commands"]
             decision = self.step(now)
-            if now >= next_tel:
+            # While commands stream, read telemetry right after a goal write, so that the bus is
+            # free when the next command comes; overdue by a whole period, read anyway.
+            just_wrote = self.counters["commands"] > writes
+            if now >= next_tel and (
+                decision.mode is not Mode.TRACK or just_wrote or now >= next_tel + period_tel
+            ):
                 next_tel = max(next_tel + period_tel, now)
                 self._telemetry(now, decision)
 

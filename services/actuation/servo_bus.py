@@ -126,11 +126,42 @@ def _io(method):
     return wrapper
 
 
+def _port_handler(port: str, min_timeout_ms: float, poll_s: float):
+    """The SDK's PortHandler, made to wait instead of spin and to allow a slower reply.
+
+    The SDK polls a non-blocking port in a tight loop while it waits for a status
+    packet, burning a core that the servo side (on a shared machine, the
+    emulator) may need to answer; a short blocking read timeout turns that spin
+    into select() waits. Its status timeout assumes a 16 ms USB latency timer;
+    ``min_timeout_ms`` raises the floor for slower links (a loaded host, a pty).
+    """
+    from dynamixel_sdk import PortHandler
+
+    class QuietPortHandler(PortHandler):
+        def setupPort(self, cflag_baud):
+            ok = super().setupPort(cflag_baud)
+            self.ser.timeout = poll_s
+            return ok
+
+        def setPacketTimeout(self, packet_length):
+            super().setPacketTimeout(packet_length)
+            self.packet_timeout = max(self.packet_timeout, min_timeout_ms)
+
+    return QuietPortHandler(port)
+
+
 class DynamixelServoBus(ServoBus):
     """XM430-W350-T servos (Protocol 2.0) through dynamixel-sdk on a serial port or pty."""
 
-    def __init__(self, port: str, baud: int = 1_000_000, ids: Sequence[int] = (1, 2, 3, 4, 5, 6)):
-        from dynamixel_sdk import GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
+    def __init__(
+        self,
+        port: str,
+        baud: int = 1_000_000,
+        ids: Sequence[int] = (1, 2, 3, 4, 5, 6),
+        min_timeout_ms: float = 50.0,
+        poll_s: float = 0.001,
+    ):
+        from dynamixel_sdk import GroupSyncRead, GroupSyncWrite, PacketHandler
 
         if not port:
             raise ServoBusError("no serial port given (--port PATH or actuation.port in the config)")
@@ -140,7 +171,7 @@ class DynamixelServoBus(ServoBus):
             )
         self.ids = tuple(int(i) for i in ids)
         self.port_name = port
-        self._port = PortHandler(port)
+        self._port = _port_handler(port, min_timeout_ms, poll_s)
         self._ph = PacketHandler(2.0)
         try:
             opened = self._port.openPort()
