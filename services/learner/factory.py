@@ -30,5 +30,5 @@ def make_agent(cfg: Config) -> Agent:
     if algo == "pd":
         from services.learner.pd import PDController
 
-        return PDController(cfg)
+        return PDController.from_config(cfg)
     raise ValueError(f"unknown learner.algo {algo!r}; choose one of {', '.join(ALGOS)}")

@@ -25,7 +25,7 @@ import torch
 
 from services.learner.agent import ACT_DIM, OBS_DIM, Agent
 from services.learner.maxdiff import MaxDiff
-from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet
+from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RolloutEngine
 from services.learner.mppi import MPPI
 from services.learner.replay import ReplayBuffer, check_finite
 from shared.config import LearnerConfig
@@ -38,6 +38,14 @@ def resolve_device(name: str) -> torch.device:
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"learner.device must be cpu or cuda[:N], got {name!r}")
     return dev
+
+
+def set_threads(cfg: LearnerConfig) -> None:
+    """torch's intra-op threads for this process: ``cfg.threads``, or 1 when the planner
+    splits its samples over its own ``plan_workers`` threads (each then runs single-threaded)."""
+    n = cfg.threads if cfg.threads > 0 else (1 if cfg.plan_workers > 1 else 0)
+    if n > 0 and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
 
 
 def as_obs(obs: Any) -> np.ndarray:
@@ -57,8 +65,8 @@ class ModelBasedAgent(Agent):
         self.name = "maxdiff" if entropy else "mppi"
         self.entropy = entropy
         self.device = resolve_device(cfg.device)
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
+        set_threads(cfg)
+        self.engine = RolloutEngine(self.device, cfg.plan_workers, cfg.plan_chunk_rows)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.model = DynamicsModel(cfg.model_hidden).to(self.device)
@@ -94,7 +102,7 @@ class ModelBasedAgent(Agent):
     # -- planning -----------------------------------------------------------------------------
     def _rollout(self, x0, u, state_dims):
         assert self._plan is not None
-        return self._plan.rollout(x0, u, state_dims)
+        return self.engine.rollout(self._plan, x0, u, state_dims)
 
     def _plan_net(self, obs: np.ndarray) -> None:
         sp = (float(obs[7]), float(obs[8]))

@@ -124,7 +124,6 @@ class PlanNet:
     def __init__(self, tensors: dict[str, torch.Tensor], n_hidden_layers: int):
         self.t = tensors
         self.n_hidden_layers = n_hidden_layers
-        self._bufs: dict[tuple, dict[str, torch.Tensor]] = {}
 
     @classmethod
     @torch.no_grad()
@@ -133,19 +132,18 @@ class PlanNet:
         dyn = [m for m in model.dyn if isinstance(m, nn.Linear)]
         val = [m for m in model.val if isinstance(m, nn.Linear)]
         t: dict[str, torch.Tensor] = {}
-        # layer 1 of both nets in one GEMM: columns [dyn | val], rows [s(7) | u(2)]
-        w1 = torch.cat([dyn[0].weight, val[0].weight], 0)  # [2h, 11]
-        b1 = torch.cat([dyn[0].bias, val[0].bias], 0)
-        w_obs = w1[:, :OBS_DIM] * inv  # x_n = (x - mean)/std folded into W, b
-        b1 = b1 - w_obs @ model.s_mean + w_obs[:, PRED_DIMS:OBS_DIM] @ setpoint.to(w1)
-        w_in = torch.cat([w_obs[:, :PRED_DIMS], w1[:, OBS_DIM:]], 1)  # [2h, 9]: s(7), u(2)
-        t["w1"] = w_in.t().contiguous()  # [9, 2h]
-        t["b1"] = b1.contiguous()
-        for i in range(1, len(dyn) - 1):
-            t[f"wd{i}"] = dyn[i].weight.t().contiguous()
-            t[f"bd{i}"] = dyn[i].bias.contiguous()
-            t[f"wv{i}"] = val[i].weight.t().contiguous()
-            t[f"bv{i}"] = val[i].bias.contiguous()
+        for name, layers in (("d", dyn), ("v", val)):
+            w1 = layers[0].weight  # [h, 11]: (x - mean)/std folded into W and b
+            w_obs = w1[:, :OBS_DIM] * inv
+            b1 = layers[0].bias - w_obs @ model.s_mean + w_obs[:, PRED_DIMS:OBS_DIM] @ setpoint.to(w1)
+            # rows [s(7) | u(2)]; the setpoint is in the bias. Separate, contiguous
+            # outputs per net: a GEMM reading a column slice of a fused [K, 2h]
+            # activation is ~20 % slower than one reading a contiguous [K, h].
+            t[f"w{name}0"] = torch.cat([w_obs[:, :PRED_DIMS], w1[:, OBS_DIM:]], 1).t().contiguous()
+            t[f"b{name}0"] = b1.contiguous()
+            for i in range(1, len(layers) - 1):
+                t[f"w{name}{i}"] = layers[i].weight.t().contiguous()
+                t[f"b{name}{i}"] = layers[i].bias.contiguous()
         # outputs: Δs = d_mean + d_std·out (physical units), Q = r_std·out (reward units).
         # Kept as [n_out, h] and used transposed: thin GEMMs are ~2.5× faster that way.
         t["wd_out"] = (dyn[-1].weight * model.d_std[:, None]).contiguous()
@@ -156,42 +154,67 @@ class PlanNet:
         return cls(t, len(dyn) - 1)
 
     @property
-    def hidden(self) -> int:
-        return self.t["b1"].shape[0] // 2
+    def hidden(self) -> tuple[int, ...]:
+        return tuple(self.t[f"bd{i}"].shape[0] for i in range(self.n_hidden_layers))
 
     def flops_per_row_step(self, with_dynamics: bool = True) -> int:
-        """Multiply-adds × 2 of one sample through one step (both nets), the bench's FLOP count."""
-        h = self.hidden
-        n_in = self.t["w1"].shape[0]
-        f = 2 * n_in * 2 * h  # layer 1, both nets
-        f += 2 * (self.n_hidden_layers - 1) * 2 * h * h  # hidden layers, both nets
-        f += 2 * h * 1  # value out
+        """2·(multiply-adds) of one sample through one step of both nets (the bench's FLOP count)."""
+        n_in = PRED_DIMS + ACT_DIM
+        dims = (n_in, *self.hidden)
+        per_net = sum(2 * a * b for a, b in zip(dims[:-1], dims[1:], strict=True))
+        f = 2 * per_net + 2 * dims[-1]  # both hidden stacks + the value output
         if with_dynamics:
-            f += 2 * h * PRED_DIMS
+            f += 2 * dims[-1] * PRED_DIMS
         return f
 
-    def _buffers(self, k: int, horizon: int, n_state: int, device) -> dict[str, torch.Tensor]:
-        key = (k, horizon, n_state, str(device))
-        b = self._bufs.get(key)
-        if b is None:
-            h = self.hidden
-            b = {
-                "x": torch.empty(k, PRED_DIMS + ACT_DIM, device=device),
-                "h1": torch.empty(k, 2 * h, device=device),
-                "hd": torch.empty(k, h, device=device),
-                "hv": torch.empty(k, h, device=device),
-                "hd2": torch.empty(k, h, device=device),
-                "hv2": torch.empty(k, h, device=device),
-                "d": torch.empty(k, PRED_DIMS, device=device),
-                "q": torch.empty(k, device=device),
-                "score": torch.empty(k, device=device),
-            }
-            self._bufs = {key: b}  # one size at a time: keep memory flat
+
+class RolloutEngine:
+    """Runs ``PlanNet`` rollouts on preallocated buffers, optionally split over worker threads.
+
+    ``workers`` > 1 splits the K samples into that many blocks, each rolled
+    out by its own thread with single-threaded kernels (the caller sets
+    ``torch.set_num_threads(1)``): on a small CPU shared with a training
+    thread this avoids OpenMP's fork/join barriers, which stall badly when
+    one of their threads is descheduled. ``chunk_rows`` caps the rows one
+    block works on at a time so its activations stay in cache.
+    """
+
+    def __init__(self, device: torch.device | str = "cpu", workers: int = 1, chunk_rows: int = 0):
+        self.device = torch.device(device)
+        if workers < 1:
+            raise ValueError(f"rollout workers must be >= 1, got {workers}")
+        if self.device.type != "cpu":
+            workers, chunk_rows = 1, 0  # one CUDA stream; splitting only adds launches
+        self.workers = workers
+        self.chunk_rows = chunk_rows
+        self._pool = None
+        if workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="rollout")
+        self._bufs: dict[int, dict[str, torch.Tensor]] = {}
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def _buffers(self, worker: int, rows: int, hidden: tuple[int, ...]) -> dict[str, torch.Tensor]:
+        b = self._bufs.get(worker)
+        if b is None or b["x"].shape[0] != rows or b["hidden"] != hidden:
+            dev = self.device
+            b = {"hidden": hidden, "x": torch.empty(rows, PRED_DIMS + ACT_DIM, device=dev)}
+            for name in ("d", "v"):
+                for i, h in enumerate(hidden):
+                    b[f"{name}{i}"] = torch.empty(rows, h, device=dev)
+            b["d"] = torch.empty(rows, PRED_DIMS, device=dev)
+            b["q"] = torch.empty(rows, device=dev)
+            self._bufs[worker] = b
         return b
 
-    @torch.inference_mode()
     def rollout(
         self,
+        net: PlanNet,
         x0: torch.Tensor,
         u: torch.Tensor,
         state_dims: Sequence[int] | None = None,
@@ -204,36 +227,61 @@ class PlanNet:
         The dynamics step after the last value is skipped when no states are wanted.
         """
         k, horizon, _ = u.shape
-        t = self.t
-        h = self.hidden
-        dev = u.device
-        b = self._buffers(k, horizon, 0 if state_dims is None else len(state_dims), dev)
-        x, h1, score, d, q = b["x"], b["h1"], b["score"], b["d"], b["q"]
-        s = x[:, :PRED_DIMS]
-        s.copy_(x0[:PRED_DIMS].to(dev).expand(k, PRED_DIMS))
-        score.zero_()
+        dev = self.device
+        x0 = x0.to(dev)
+        u_t = u.transpose(0, 1).contiguous()  # [H, K, 2]: each step reads a contiguous block
+        score = torch.zeros(k, device=dev)
         states = None
+        dims = None
         if state_dims is not None:
             dims = torch.as_tensor(list(state_dims), device=dev, dtype=torch.long)
-            states = torch.empty(k, horizon, len(state_dims), device=dev)
+            states = torch.empty(horizon, k, len(state_dims), device=dev)
+        n_blocks = min(self.workers, k)
+        edges = [k * i // n_blocks for i in range(n_blocks + 1)]
+        per_block = max(edges[i + 1] - edges[i] for i in range(n_blocks))
+        rows = min(per_block, self.chunk_rows) if self.chunk_rows > 0 else per_block
+
+        def block(worker: int, k0: int, k1: int) -> None:
+            with torch.inference_mode():
+                buf = self._buffers(worker, rows, net.hidden)
+                for c0 in range(k0, k1, rows):
+                    c1 = min(c0 + rows, k1)
+                    self._rollout_rows(net, buf, x0, u_t, c0, c1, score, states, dims)
+
+        futures = [self._pool.submit(block, w, edges[w], edges[w + 1]) for w in range(1, n_blocks)]
+        try:
+            block(0, edges[0], edges[1])
+        finally:
+            for f in futures:
+                f.result()
+        return score, (states.transpose(0, 1) if states is not None else None)
+
+    @staticmethod
+    def _rollout_rows(net, buf, x0, u_t, c0, c1, score, states, dims) -> None:
+        t = net.t
+        n = c1 - c0
+        horizon = u_t.shape[0]
+        x = buf["x"][:n]
+        s = x[:, :PRED_DIMS]
+        s.copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
+        d, q = buf["d"][:n], buf["q"][:n]
+        sc = score[c0:c1]
+        n_layers = net.n_hidden_layers
         w_dout_t = t["wd_out"].t()
         for step in range(horizon):
-            x[:, PRED_DIMS:].copy_(u[:, step])
-            torch.addmm(t["b1"], x, t["w1"], out=h1)
-            h1.relu_()
-            hd, hv = h1[:, :h], h1[:, h:]
-            for i in range(1, self.n_hidden_layers):
-                od, ov = (b["hd"], b["hv"]) if i % 2 == 1 else (b["hd2"], b["hv2"])
+            x[:, PRED_DIMS:].copy_(u_t[step, c0:c1])
+            hd = hv = x
+            for i in range(n_layers):
+                od, ov = buf[f"d{i}"][:n], buf[f"v{i}"][:n]
                 torch.addmm(t[f"bd{i}"], hd, t[f"wd{i}"], out=od)
                 torch.addmm(t[f"bv{i}"], hv, t[f"wv{i}"], out=ov)
                 hd, hv = od.relu_(), ov.relu_()
             torch.mv(hv, t["wv_out"], out=q)
-            score.add_(q)
+            sc.add_(q)
             if step == horizon - 1 and states is None:
                 break
             torch.addmm(t["bd_out"], hd, w_dout_t, out=d)
             s.add_(d)
             if states is not None:
-                states[:, step] = s.index_select(1, dims)
-        score.add_(t["bv_out"] * horizon)
-        return score.clone(), states
+                states[step, c0:c1] = s.index_select(1, dims)
+        sc.add_(t["bv_out"] * horizon)

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from services.learner.agent import ACT_DIM, OBS_DIM, Agent
-from services.learner.mbrl import as_obs, resolve_device
+from services.learner.mbrl import as_obs, resolve_device, set_threads
 from services.learner.model import PRED_DIMS, mlp
 from services.learner.replay import ReplayBuffer
 from shared.config import LearnerConfig
@@ -67,8 +67,7 @@ class SACAgent(Agent):
     def __init__(self, cfg: LearnerConfig, *, min_capacity: int = 0):
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
+        set_threads(cfg)
         h = cfg.sac_hidden
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet
+from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RolloutEngine
 from services.learner.replay import ReplayBuffer
 
 
@@ -26,7 +26,8 @@ def test_fast_rollout_matches_model_step_by_step():
     x0 = torch.tensor([0.05, -0.02, 0.1, 0.0, 0.01, -0.02, 0.0, 0.03, -0.04])
     u = torch.rand(16, 6, 2) * 2 - 1
     net = PlanNet.from_model(m, x0[7:9], torch.device("cpu"))
-    score, states = net.rollout(x0, u, state_dims=(0, 1, 4))
+    engine = RolloutEngine()
+    score, states = engine.rollout(net, x0, u, state_dims=(0, 1, 4))
     with torch.no_grad():
         x = x0.expand(16, 9).clone()
         ref_score = torch.zeros(16)
@@ -38,9 +39,17 @@ def test_fast_rollout_matches_model_step_by_step():
     torch.testing.assert_close(score, ref_score, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(states, torch.stack(ref_states, 1), rtol=1e-4, atol=1e-5)
     # without states the last dynamics step is skipped: same score
-    score2, none = net.rollout(x0, u, None)
+    score2, none = engine.rollout(net, x0, u, None)
     assert none is None
     torch.testing.assert_close(score2, ref_score, rtol=1e-4, atol=1e-4)
+    # split over worker threads and row chunks: the same numbers
+    split = RolloutEngine(workers=3, chunk_rows=4)
+    try:
+        score3, states3 = split.rollout(net, x0, u, state_dims=(0, 1, 4))
+    finally:
+        split.close()
+    torch.testing.assert_close(score3, score, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(states3, states, rtol=1e-5, atol=1e-6)
 
 
 def test_buffer_fills_next_action_and_marks_chain_breaks():
