@@ -265,11 +265,12 @@ class Trainer:
 
     # -- set-up -----------------------------------------------------------------------------
     def _start_fresh(self) -> None:
+        # build first: a bad device or sim setting must not leave a half-made run directory behind
+        self.env = self.env_factory(self.cfg)
+        self.agent = self.agent_factory(self.cfg)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write(self.run_dir / "config.toml", to_toml(self.cfg))
         (self.run_dir / "metrics.jsonl").write_bytes(b"")
-        self.env = self.env_factory(self.cfg)
-        self.agent = self.agent_factory(self.cfg)
         obs, info = self.env.reset(seed=self.cfg.sim.seed)
         self.obs = _check_obs(obs, "reset")
         self.puck_xy = _puck_xy(self.obs, info)
@@ -290,6 +291,10 @@ class Trainer:
         if st["algo"] != self.cfg.learner.algo or st["task"] != self.cfg.task.name:
             raise TrainError(
                 f"checkpoint {ck} is a {st['algo']}/{st['task']} run, not {self.cfg.learner.algo}/{self.cfg.task.name}"
+            )
+        if self.cfg.task.train_steps < st["step"]:
+            raise TrainError(
+                f"{self.run_dir} has already trained {st['step']} steps; --steps must be at least that"
             )
         self.agent = self.agent_factory(self.cfg)
         try:

@@ -418,3 +418,20 @@ def test_ctrl_c_checkpoints_and_resume_continues(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1])["resumed_from"] == len(logged)
     assert _steps_logged(run) == list(range(len(logged) + 10))
+
+
+def test_resume_to_fewer_steps_than_done_is_refused(tmp_path):
+    run = tmp_path / "run"
+    _trainer(_cfg(60), run)[0].run()
+    with pytest.raises(TrainError, match="already trained 60 steps"):
+        _trainer(_cfg(40), run, resume=True)[0].run()
+
+
+def test_failing_set_up_leaves_no_run_directory(tmp_path):
+    def broken_env(cfg):
+        raise ValueError("start (0.5, 0) m is not on the plate")
+
+    t, _ = _trainer(_cfg(10), tmp_path / "run", env=broken_env)
+    with pytest.raises(ValueError, match="not on the plate"):
+        t.run()
+    assert not (tmp_path / "run").exists()
