@@ -214,7 +214,7 @@ class Lifecycle:
         if self.phase in ("idle", "stopped"):
             raise LifecycleError(f"run {self.run_id} is {self.phase}: no fault injected")
         self.faults_injected.append((self.step, kind))
-        return [Effect("fault", self.step, {"kind": kind, "scheduled": False})]
+        return [Effect("fault", self.step, {"fault": kind, "scheduled": False})]
 
     # -- the clock ---------------------------------------------------------------------------
     def on_step(self, puck_xy_m: tuple[float, float] | None = None, action=None) -> list[Effect]:
@@ -260,7 +260,7 @@ class Lifecycle:
             out.append(Effect("setpoint", self.step, {"xy_m": list(xy), "phase": "train", "index": index}))
         if plan.fault is not None:
             self.faults_injected.append((self.step, plan.fault))
-            out.append(Effect("fault", self.step, {"kind": plan.fault, "scheduled": True}))
+            out.append(Effect("fault", self.step, {"fault": plan.fault, "scheduled": True}))
         return out
 
     def _begin_eval(self, after: str) -> list[Effect]:

@@ -211,9 +211,9 @@ class SupervisorService:
             reason = f"service:{v.service}"
             self.lost_log.append({"kind": v.kind, "service": v.service, "t_unix_s": time.time()})
             if v.kind == "lost":
-                self.pub_alert.put(s.Alert(source="supervisor", level="warning",
-                                           message=f"{v.service} is gone; the run pauses until it returns"))
                 if self.run is not None and self.run.phase not in ("stopped",):
+                    self.pub_alert.put(s.Alert(source="supervisor", level="warning",
+                                               message=f"{v.service} is gone; the run pauses until it returns"))
                     self._event("service_lost", {"service": v.service})
                     self._apply(self.run.pause(reason))
             else:
@@ -234,7 +234,11 @@ class SupervisorService:
         except queue.Empty:
             return 0
         while cmd is not None:
-            self._on_step(cmd)
+            try:
+                self._on_step(cmd)
+            except Exception as e:  # one bad step must not take the run's supervisor down
+                log.exception("step failed")
+                self.pub_alert.put(s.Alert(source="supervisor", level="error", message=f"step failed: {e!r}"))
             n += 1
             try:
                 cmd = self._commands.get_nowait()
@@ -294,7 +298,7 @@ class SupervisorService:
         step = run.step if run is not None else 0
         data = data or {}
         if self.recorder is not None:
-            self.recorder.event(kind, step, **data)
+            self.recorder.event(kind, step, data)
         self.pub_event.put(
             s.RunEvent(run_id=run.run_id if run else "", kind=kind, step=step,
                        detail=json.dumps(data, default=str)[:2000])
@@ -313,15 +317,15 @@ class SupervisorService:
                     data["file"] = path.name
                 data.update({k: summary.get(k) for k in ("mean_error_m", "std_error_m", "mse_m2", "n_segments")})
             if self.recorder is not None:
-                self.recorder.event(e.kind, e.step, **data)
+                self.recorder.event(e.kind, e.step, data)
             self.pub_event.put(s.RunEvent(run_id=self.run.run_id, kind=e.kind, step=e.step,
                                           detail=json.dumps(data, default=str)[:2000]))
             if e.kind == "setpoint":
                 self._publish_setpoint()
             elif e.kind == "fault":
-                self.pub_fault.put(s.Fault(kind=data["kind"]))
-                self._pending_fault_step[self.run.train_step] = data["kind"]
-                log.info("fault %s injected at step %d", data["kind"], e.step)
+                self.pub_fault.put(s.Fault(kind=data["fault"]))
+                self._pending_fault_step[self.run.train_step] = data["fault"]
+                log.info("fault %s injected at step %d", data["fault"], e.step)
             elif e.kind == "eval_segment":
                 rel = data.get("release_xy_m")
                 if rel is not None:

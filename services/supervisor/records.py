@@ -106,8 +106,8 @@ class RunRecorder:
             return
         f.write(json.dumps(_clean(row), separators=(",", ":")) + "\n")
 
-    def event(self, kind: str, step: int, **data: Any) -> None:
-        self._line("events", {"t_ns": time.time_ns(), "step": step, "kind": kind, **data})
+    def event(self, kind: str, step: int, data: dict[str, Any] | None = None) -> None:
+        self._line("events", {**(data or {}), "t_ns": time.time_ns(), "step": step, "kind": kind})
 
     def transition(self, row: dict) -> None:
         self._line("transitions", row)

@@ -99,9 +99,9 @@ def test_scheduled_and_requested_faults():
     lc = Lifecycle("r1", tiny(**{"supervisor.fault_at_step": 30, "supervisor.fault_kind": "buckle"}))
     lc.start()
     faults = [e for e in run_steps(lc, 35) if e.kind == "fault"]
-    assert [(f.step, f.data["kind"], f.data["scheduled"]) for f in faults] == [(30, "buckle", True)]
+    assert [(f.step, f.data["fault"], f.data["scheduled"]) for f in faults] == [(30, "buckle", True)]
     eff = lc.fault("break")
-    assert eff[0].data == {"kind": "break", "scheduled": False}
+    assert eff[0].data == {"fault": "break", "scheduled": False}
     assert lc.status()["faults"] == [{"step": 30, "kind": "buckle"}, {"step": 35, "kind": "break"}]
     with pytest.raises(LifecycleError, match="unknown fault"):
         lc.fault("melt")

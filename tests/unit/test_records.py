@@ -38,7 +38,7 @@ def test_transitions_pair_consecutive_steps_with_the_papers_reward():
 def test_run_directory_holds_config_events_transitions_metrics_and_eval(tmp_path):
     cfg = load_config("center")
     rec = RunRecorder(tmp_path, "run-1", cfg, {"algo": "pd", "task": "center"})
-    rec.event("start", 0, detail="x")
+    rec.event("start", 0, {"detail": "x", "kind": "ignored"})
     rec.transition({"step": 0, "reward": float("nan"), "obs": np.zeros(9)})
     rec.metrics({"step": 10, "reward_mean": -1.0})
     rec.evaluation({"mean_error_m": 0.02, "segments": []})
