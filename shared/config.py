@@ -154,7 +154,8 @@ class StrutConfig(_Section):
     unbuckle_extension_m: PosFloat = 0.008
     buckled_slope: UnitFloat = 0.1  # fraction of further extension a buckled strut still passes on
     buckled_stiffness: Annotated[float, Meta(gt=0, le=1.0)] = 0.15  # relative axial stiffness
-    buckle_noise_m: NonNegFloat = 0.0005  # load-dependent jitter of a buckled strut (per control step)
+    buckle_noise_m: NonNegFloat = 0.002  # load-dependent jitter of a buckled strut (1 sigma, 0.2 s correlation)
+    buckle_bias_m: NonNegFloat = 0.01  # how it buckled: a length bias drawn at each snap (1 sigma)
     break_servo_ids: tuple[int, ...] = (2, 4, 6)  # which struts `break` cuts by default
     broken_stiffness: tuple[float, ...] = (0.45, 0.3, 0.2)  # relative stiffness of each cut strut
     broken_tension_ratio: UnitFloat = 0.5  # a cut strut pulls weaker than it pushes

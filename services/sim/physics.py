@@ -65,7 +65,8 @@ _THERMAL_TAU_S = 600.0
 _THERMAL_C_PER_A2 = 25.0  # steady-state rise per A² of current
 _OVERHEAT_C = 80.0
 HW_OVERHEAT = 1 << 2
-_TENSION_BAND_N = 0.3  # Hardware Error Status bit 2
+_TENSION_BAND_N = 0.3
+_BUCKLE_NOISE_TAU_S = 0.2  # Hardware Error Status bit 2
 # keep |a|^-n representable in the modal recursion: chunks with ζ·ω·dt·n <= this
 _MAX_DECAY_PER_CHUNK = 20.0
 _MAX_CHUNK = 200
@@ -153,6 +154,7 @@ class Rig:
         self._current_ma = np.zeros(6)
         self.buckled = np.zeros(6, bool)
         self._buckle_noise_m = np.zeros(6)
+        self._buckle_bias_m = np.zeros(6)
         self.broken_stiffness = np.ones(6)
         self._broken_sag_m = np.zeros(6)
         self._in_tension = np.zeros(6, bool)
@@ -391,13 +393,13 @@ class Rig:
         # servos and struts
         pos = self._servo_trajectory(n)
         rest = self._rest_lengths(pos)
-        if self.buckled.any() and sc.buckle_noise_m > 0:
-            self._buckle_noise_m = np.where(
-                self.buckled,
-                0.8 * self._buckle_noise_m + sc.buckle_noise_m * self.rng.standard_normal(6),
-                0.0,
-            )
-            eff = hsa.effective_lengths(rest, self.buckled, sc) + self._buckle_noise_m
+        if self.buckled.any():
+            # a buckled HSA's shape depends on how it buckled (a bias drawn at the snap) and wanders
+            # with the load (an AR(1) jitter with a 0.2 s correlation time, whatever the chunk length)
+            rho = math.exp(-n * self.h / _BUCKLE_NOISE_TAU_S)
+            jitter = sc.buckle_noise_m * math.sqrt(1 - rho * rho) * self.rng.standard_normal(6)
+            self._buckle_noise_m = np.where(self.buckled, rho * self._buckle_noise_m + jitter, 0.0)
+            eff = hsa.effective_lengths(rest, self.buckled, sc) + self._buckle_noise_m + self._buckle_bias_m
         else:
             eff = hsa.effective_lengths(rest, self.buckled, sc)
         cut = self.broken_stiffness < 1.0
@@ -449,7 +451,15 @@ class Rig:
         self.q, self.qd = q[-1].copy(), qd[-1].copy()
         t0 = self.t_s
         self._k += n
-        self.buckled = hsa.update_buckled(rest[-1], self.buckled, sc)
+        was = self.buckled
+        self.buckled = hsa.update_buckled(rest[-1], was, sc)
+        if (self.buckled != was).any():
+            snapped = self.buckled & ~was
+            self._buckle_bias_m = np.where(
+                snapped,
+                sc.buckle_bias_m * self.rng.standard_normal(6),
+                np.where(self.buckled, self._buckle_bias_m, 0.0),
+            )
         self._update_loads(rest[-1], weights, n * self.h)
         rpy = np.empty((n, 3))
         rpy[:, :2] = q[:, :2]
