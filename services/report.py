@@ -196,8 +196,8 @@ def plot_rewards_overlay(runs: list[dict], path: Path) -> Path:
     for run in runs:
         if not run["rewards"].size:
             continue
-        algo = run["cfg"].learner.algo
-        col = colours.setdefault(algo, f"C{len(colours)}")
+        algo = f"{run['cfg'].learner.algo}/{run['cfg'].task.name}"  # one colour per algorithm and task
+        col = colours.setdefault(algo, f"C{len(colours) % 10}")
         win = max(1, len(run["rewards"]) // 50)
         label = None if algo in labelled else algo
         labelled.add(algo)
