@@ -85,6 +85,14 @@ class Actuation:
         """Ping, extended position mode, level goals, torque on. Raises ServoBusError."""
         models = self.bus.ping_all()
         log.info("servos %s answer (models %s)", list(models), sorted(set(models.values())))
+        readings = self.bus.read()
+        if readings.any_error:
+            # left over from before this start (starting the service is the operator's reset)
+            log.warning("rebooting servos in error: %s", hw_error_summary(readings.ids, readings.hw_error))
+            for i, e in zip(readings.ids, readings.hw_error, strict=True):
+                if e:
+                    self.bus.reboot(i)
+            time.sleep(0.05)
         self.bus.setup(MODE_EXTENDED_POSITION, self.act.profile_velocity)
         self._write(self.chain.hold_level(), self.clock())
         errors = self.bus.set_torque(True)

@@ -189,3 +189,20 @@ def test_dynamixel_bus_missing_port_is_a_clear_error(tmp_path):
         DynamixelServoBus(str(tmp_path / "nope"))
     with pytest.raises(ServoBusError, match="no serial port"):
         DynamixelServoBus("")
+
+
+def test_service_start_reboots_a_servo_left_in_error_and_powers_all(cfg):
+    from services.actuation.main import Actuation
+    from shared.bus import open_session
+
+    with open_session(connect=(), mode="peer") as session:
+        bus = FakeServoBus()
+        bus.inject_error(5, 0x04)
+        act = Actuation(cfg, bus, session, "unit2")
+        try:
+            act.start()
+            assert bus.reboots == [5] and bus.torque == [True] * 6 and bus.mode == [4] * 6
+        finally:
+            act.shutdown()
+            act.close()
+        assert bus.torque == [False] * 6
