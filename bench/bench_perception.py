@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rpy = np.zeros(3)
     xy, v = np.array([0.0, 0.0]), np.array([0.3, -0.2])
-    render_ms, proc_ms, full_ms = [], [], []
+    render_ms, proc_ms, full_ms, tags_ms, puck_ms = [], [], [], [], []
     tilt_err, yaw_err, puck_err, vel_err = [], [], [], []
     n_plate = n_puck = n_visible = 0
     for i in range(a.frames):
@@ -79,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
             full_ms.append((t2 - t1) * 1e3)
         else:
             proc_ms.append((t2 - t1) * 1e3)
+            tags_ms.append(est.last_stage_ms[0])
+            puck_ms.append(est.last_stage_ms[1])
         n_plate += s.plate_valid
         n_visible += not hidden
         if s.plate_valid:
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         "render_ms": {"p50": q(render_ms, 50), "p99": q(render_ms, 99), "max": round(max(render_ms), 3)},
         "latency_ms": {"p50": q(all_ms, 50), "p99": q(all_ms, 99), "max": round(float(all_ms.max()), 3)},
         "tracking_ms": {"p50": q(proc_ms, 50), "p99": q(proc_ms, 99)},
+        "tracking_stage_ms_p50": {"tags": q(tags_ms, 50), "puck": q(puck_ms, 50)},
         "full_search_ms": {
             "count": len(full_ms),
             "p50": q(full_ms, 50),

@@ -226,7 +226,7 @@ class PerceptionConfig(_Section):
     decode_sharpening: NonNegFloat = 0.25
     max_hamming: NonNegInt = 1  # reject tag decodes with more corrected bits
     min_decision_margin: NonNegFloat = 20.0  # reject weak tag decodes
-    tag_roi_margin_px: PosInt = 60  # search a tag this far around its last corners first
+    tag_roi_margin_px: PosInt = 40  # search a tag this far around its last corners first (it moves < 10 px a frame)
     tag_hold_s: NonNegFloat = 0.1  # a lost tag's last pose stands in for this long (then plate invalid)
     puck_search_px: PosInt = 80  # search window half-size around the last puck
     puck_radius_tol: Annotated[float, Meta(gt=0, lt=1)] = 0.2  # accepted rim radius: expected ± this fraction

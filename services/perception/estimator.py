@@ -98,6 +98,7 @@ class Estimator:
         self._last_rpy = (0.0, 0.0, 0.0)
         self.last_plate: PlatePose | None = None
         self.last_puck_px: np.ndarray | None = None
+        self.last_stage_ms = (0.0, 0.0)  # (tags + plate pose, puck) of the last frame
         self.stats = Stats()
 
     def _pose(self, found: dict[int, TagPose], tag_id: int, t_ns: int) -> TagPose | None:
@@ -117,6 +118,7 @@ class Estimator:
             gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
         view = self.rectifier.view(gray)
         found = self.tags.detect(view)
+        t_tags = time.perf_counter()
         top = self._pose(found, self.cam.top_tag_id, capture_stamp_ns)
         base = self._pose(found, self.cam.base_tag_id, capture_stamp_ns)
         plate = plate_pose(top, base, self.cam) if top is not None and base is not None else None
@@ -128,6 +130,7 @@ class Estimator:
         puck_valid = False
         px = self.puck.detect(view, plate) if plate_valid else None
         self.last_puck_px = None if px is None else px.uv
+        self.last_stage_ms = ((t_tags - t0) * 1e3, (time.perf_counter() - t_tags) * 1e3)  # tags, puck
         if px is not None:
             xy = ray_cast(px.uv, plate, self.cam, self.K)
             if xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01):
