@@ -163,10 +163,15 @@ class Rig:
         self.q[:] = self.offset3  # at rest: level command, the plate sits at its offset
         self._modal_key = None
         self._times_cache: dict[int, np.ndarray] = {}
+        self._decay_cache: dict[int, np.ndarray] = {}
         self._weights_key = None
         self._thermal_dt_s = 0.0
         self.puck = PuckModel(p.puck, self.h)
-        self._rest_len = self._rest_lengths(self.pos_ticks[None, :])[0]
+        self._update_rest_coef()
+        self._rest_len = self._rest_lengths(self.pos_ticks)
+        self._weights = np.ones(6)
+        self._loads_fresh = True
+        self._skip_cos = 1.0 / math.sqrt(1.0 + p.puck.mu_static**2)  # cos(tilt) of the dead zone's edge
         self.trace = RigTrace()
 
     # ----- parameters -------------------------------------------------------------------------
@@ -227,9 +232,11 @@ class Rig:
         return np.rint(self.pos_ticks).astype(np.int64)
 
     def present_current_ma(self) -> np.ndarray:
+        self._update_loads()
         return self._current_ma.copy()
 
     def temperature_c(self) -> np.ndarray:
+        self._update_loads()
         return self._temp_c.copy()
 
     def hw_error(self) -> np.ndarray:
@@ -281,6 +288,7 @@ class Rig:
             self.wear = sc.wear
         else:
             raise ValueError(f"unknown rig fault {kind!r}; choose one of {', '.join(self.FAULTS)}")
+        self._update_rest_coef()
 
     # ----- puck -------------------------------------------------------------------------------
 
@@ -325,11 +333,16 @@ class Rig:
         n = int(_MAX_DECAY_PER_CHUNK / (self.params.damping_ratio * w * self.h))
         return max(1, min(_MAX_CHUNK, n))
 
-    def _rest_lengths(self, pos_ticks: np.ndarray) -> np.ndarray:
+    def _update_rest_coef(self) -> None:
+        """rest length = c0 + c1·ticks, per strut (changes with wear and cuts only)."""
         nom, rate = hsa.physical_len_rate(self.cfg.sim.strut, self.wear)
         p = self.params
-        ang = (pos_ticks - self.neutral) * RAD_PER_TICK
-        return nom * p.nominal_scale + rate * p.rate_scale * self.direction * ang + self._broken_sag_m
+        c1 = rate * p.rate_scale * self.direction * RAD_PER_TICK
+        self._rest_c1 = c1
+        self._rest_c0 = nom * p.nominal_scale + self._broken_sag_m - c1 * self.neutral
+
+    def _rest_lengths(self, pos_ticks: np.ndarray) -> np.ndarray:
+        return self._rest_c0 + self._rest_c1 * pos_ticks
 
     def _servo_trajectory(self, n: int) -> np.ndarray:
         """Servo positions (n, 6) in ticks at the end of each substep, goal held constant."""
@@ -342,15 +355,25 @@ class Rig:
         e0 = target - self.pos_ticks
         ae = np.abs(e0)
         elin = rate / kp
-        # ramp at the rate limit until the error is within the linear band, then decay exponentially
+        if all_on and ae.max() <= elin:  # the common case: every servo within its linear band
+            return target - e0 * self._decay(n)[:, None]
+        # ramp at the rate limit until the error is within the linear band (at t1), then decay
+        # exponentially: e = sgn·(max(ramp − elin, 0) + min(|e0|, elin)·min(1, exp(−kp·(t − t1))))
         t1 = np.maximum(0.0, (ae - elin) / rate)
-        driven = np.sign(e0) * np.where(
-            t < t1, ae - rate * t, np.minimum(ae, elin) * np.exp(-kp * np.maximum(t - t1, 0.0))
-        )
+        ramp = np.maximum((ae - elin) - rate * t, 0.0)
+        tail = np.minimum(1.0, self._decay(n)[:, None] * np.exp(np.minimum(kp * t1, 600.0)))
+        driven = np.sign(e0) * (ramp + np.minimum(ae, elin) * tail)
         if all_on:
             return target - driven
         limp = e0 * np.exp(-t / sc.limp_tau_s)
         return target - np.where(self._torque, driven, limp)
+
+    def _decay(self, n: int) -> np.ndarray:
+        """exp(-kp t) at the substep end times (n,)."""
+        d = self._decay_cache.get(n)
+        if d is None:
+            d = self._decay_cache[n] = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))
+        return d
 
     def _times(self, n: int) -> np.ndarray:
         """Substep end times (n,) relative to the chunk start."""
@@ -361,7 +384,7 @@ class Rig:
 
     def _modal(self, weights: np.ndarray):
         """Map (3, 6) from effective strut lengths to the plate's static target, and the DOF modes."""
-        key = tuple(np.round(weights, 12))
+        key = weights.tobytes()
         if key == self._modal_key:
             return self._modal_cache
         J = self.J
@@ -427,40 +450,45 @@ class Rig:
         m0 = (lam2 * self.q - self.qd) / (lam2 - lam)
         m = pw * (m0 + beta * np.cumsum(target / pw, axis=0))
         q = 2.0 * m.real
-        qd = 2.0 * (lam * m).real
         roll, pitch = q[:, 0], q[:, 1]
         yaw = self.params.yaw_per_tilt * np.hypot(roll, pitch)
 
         # puck: gravity in the plate frame, R^T [0, 0, -g] with R = Rz Ry Rx
         cp = np.cos(pitch)
-        gx = G_MPS2 * np.sin(pitch)
-        gy = -G_MPS2 * cp * np.sin(roll)
-        gn = G_MPS2 * cp * np.cos(roll)
+        cpcr = cp * np.cos(roll)  # cos of the plate's tilt from horizontal
         puck = self.puck
-        xs: list[float] = []
-        ys: list[float] = []
-        if puck.can_skip(float(np.max((gx * gx + gy * gy) / (gn * gn))) ** 0.5):
+        if puck.at_rest and float(cpcr.min()) >= self._skip_cos:
+            # static friction holds all chunk long (tan tilt <= mu_s): nothing moves
             xy = np.broadcast_to(np.array([puck.x, puck.y]), (n, 2))
         else:
-            puck.advance(gx, gy, gn, xs, ys)
+            xs: list[float] = []
+            ys: list[float] = []
+            puck.advance(G_MPS2 * np.sin(pitch), -G_MPS2 * cp * np.sin(roll), G_MPS2 * cpcr, xs, ys)
             xy = np.array((xs, ys)).T
 
         # commit state
         self.pos_ticks = pos[-1]
         self._rest_len = rest[-1]
-        self.q, self.qd = q[-1].copy(), qd[-1].copy()
+        self.q, self.qd = q[-1].copy(), 2.0 * (lam * m[-1]).real
         t0 = self.t_s
         self._k += n
         was = self.buckled
-        self.buckled = hsa.update_buckled(rest[-1], was, sc)
-        if (self.buckled != was).any():
+        if was.any() or hsa.neighbour_extension(rest[-1]).max() > sc.buckle_extension_m:
+            self.buckled = hsa.update_buckled(rest[-1], was, sc)
+        if self.buckled is not was and (self.buckled != was).any():
             snapped = self.buckled & ~was
             self._buckle_bias_m = np.where(
                 snapped,
                 sc.buckle_bias_m * self.rng.standard_normal(6),
                 np.where(self.buckled, self._buckle_bias_m, 0.0),
             )
-        self._update_loads(rest[-1], weights, n * self.h)
+        # loads (servo currents, heating) are computed when asked for, when a cut strut needs to
+        # know which way it is loaded, and about once a sim second for the thermal model
+        self._load_args = (rest[-1], weights)
+        self._loads_fresh = False
+        self._thermal_dt_s += n * self.h
+        if self._thermal_dt_s >= 1.0 or cut.any():
+            self._update_loads()
         rpy = np.empty((n, 3))
         rpy[:, :2] = q[:, :2]
         rpy[:, 2] = yaw
@@ -469,7 +497,11 @@ class Rig:
     def _actual_lengths(self) -> np.ndarray:
         return self.L0 + self.J @ self.q
 
-    def _update_loads(self, rest_len: np.ndarray, weights: np.ndarray, dt_s: float) -> None:
+    def _update_loads(self) -> None:
+        if self._loads_fresh:
+            return
+        self._loads_fresh = True
+        rest_len, weights = self._load_args
         sc = self.cfg.sim.strut
         # compression positive: the strut wants to be longer than the plate lets it be
         force_n = sc.axial_stiffness_n_per_m * weights * (rest_len - self._actual_lengths())
@@ -483,7 +515,6 @@ class Rig:
             amps * 1000.0 + np.where(self._torque, _IDLE_MA, 0.0) * np.sign(amps)
         )
         # the housing's time constant is minutes: integrate it about once a sim second
-        self._thermal_dt_s += dt_s
         if self._thermal_dt_s >= 1.0:
             t_ss = _AMBIENT_C + _THERMAL_C_PER_A2 * amps**2
             self._temp_c += (t_ss - self._temp_c) * (1.0 - math.exp(-self._thermal_dt_s / _THERMAL_TAU_S))

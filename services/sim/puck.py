@@ -96,11 +96,10 @@ class PuckModel:
         h = self.dt_s
         kh = p.k_accel * h
         # per-substep velocity increments and friction limits, computed vectorised up front
-        ax = (kh * np.asarray(gx)).tolist()
-        ay = (kh * np.asarray(gy)).tolist()
-        gn = np.asarray(gn)
-        ls = (p.k_accel * p.mu_static * h * gn).tolist()
-        lk = ((p.k_accel * p.mu_kinetic + p.rolling_resistance) * h * gn).tolist()
+        coef = np.array(
+            [kh, kh, p.k_accel * p.mu_static * h, (p.k_accel * p.mu_kinetic + p.rolling_resistance) * h]
+        )
+        ax, ay, ls, lk = (coef[:, None] * np.array((gx, gy, gn, gn))).tolist()
         e1 = 1.0 + p.restitution
         keep_t = 1.0 - p.wall_friction
         A = p.apothem_m
