@@ -46,6 +46,9 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("center", help="config preset (center, arbitrary, cpu)"),
         connect: list[str] = typer.Option([], help=CONNECT_HELP),
         rig: str = typer.Option("", help="rig namespace; default: the config's bus.rig"),
+        sim_clock: bool = typer.Option(
+            False, "--sim-clock", help="time watchdogs on the sim's published clock"
+        ),
         verbose: bool = typer.Option(False, "--verbose", "-v", help="log every alert and the counters"),
     ):
         """Drive the six servos from commands: smoothing, IK, limits, watchdog, torque off on exit."""
@@ -63,7 +66,12 @@ def register(app: typer.Typer) -> None:
         _signals(stop)
         try:
             rc = serve(
-                cfg, port or cfg.actuation.port, connect or list(cfg.bus.connect), rig or cfg.bus.rig, stop
+                cfg,
+                port or cfg.actuation.port,
+                connect or list(cfg.bus.connect),
+                rig or cfg.bus.rig,
+                stop,
+                sim_clock=sim_clock,
             )
         except (ServoBusError, BusError) as e:
             _fail(str(e))

@@ -65,12 +65,36 @@ class Actuation:
         self._bus_failures = 0
         self._alert_times: dict[str, float] = {}
 
-        self.sub_command = Subscriber(session, "command", rig, on_msg=lambda m: self._wake.set())
-        self.sub_state = Subscriber(session, "state", rig)
+        # arrival times on the service's own clock (wall, or the sim's when it follows the sim clock)
+        self._rx_t: dict[str, float | None] = {"command": None, "state": None}
+        self._dropped_seen = 0
+        self.sub_command = Subscriber(session, "command", rig, on_msg=self._on_command)
+        self.sub_state = Subscriber(session, "state", rig, on_msg=self._on_state)
         self.sub_fault = Subscriber(session, "fault", rig, on_msg=self._on_fault)
         self.pub_telemetry = Publisher(session, "telemetry", rig)
         self.pub_alert = Publisher(session, "alert", rig)
         self.token = declare_alive(session, rig, "actuation")
+
+    def _on_command(self, m: schemas.Command) -> None:
+        self._rx_t["command"] = self.clock()
+        self._wake.set()
+
+    def _on_state(self, m: schemas.State) -> None:
+        self._rx_t["state"] = self.clock()
+
+    def _age(self, name: str, now: float) -> float:
+        t = self._rx_t[name]
+        return float("inf") if t is None else max(0.0, now - t)
+
+    def _check_dropped(self, now: float) -> None:
+        subs = (self.sub_command, self.sub_state, self.sub_fault)
+        dropped = sum(s.dropped for s in subs)
+        if dropped > self._dropped_seen:
+            last = "; ".join(s.last_error for s in subs if s.last_error)
+            if self.alert(
+                "warning", f"dropped {dropped} undecodable payload(s) so far: {last}", now, key="dropped"
+            ):
+                self._dropped_seen = dropped
 
     def _on_fault(self, f: schemas.Fault) -> None:
         try:
@@ -133,14 +157,15 @@ class Actuation:
         extra = f" (torque off failed: {'; '.join(errors)})" if errors else ""
         self.alert("error", f"torque off on all servos: {reason}{extra}", now, key="fault", min_gap_s=0.0)
 
-    def alert(self, level: str, message: str, now: float, key: str = "", min_gap_s: float = 1.0) -> None:
-        """Publish an Alert (and log it); the same ``key`` at most once per ``min_gap_s``."""
+    def alert(self, level: str, message: str, now: float, key: str = "", min_gap_s: float = 1.0) -> bool:
+        """Publish an Alert (and log it); the same ``key`` at most once per ``min_gap_s``. True if sent."""
         k = key or message
         if now - self._alert_times.get(k, -1e9) < min_gap_s:
-            return
+            return False
         self._alert_times[k] = now
         getattr(log, {"info": "info", "warning": "warning"}.get(level, "error"))(message)
         self.pub_alert.put(schemas.Alert(source="actuation", level=level, message=message))
+        return True
 
     # -- faults from the bus -------------------------------------------------------------------
 
@@ -228,11 +253,11 @@ class Actuation:
             except queue.Empty:
                 break
         state = self.sub_state.latest()
-        self.safety.observe_state(None if state is None else state.valid, self.sub_state.age_s(), now)
+        self.safety.observe_state(None if state is None else state.valid, self._age("state", now), now)
         cmd = self.sub_command.latest()
         key = None if cmd is None else (cmd.seq, cmd.stamp_ns, cmd.source)
         fresh = cmd is not None and key != self._last_cmd_key
-        decision = self.safety.decide(now, self.sub_command.age_s())
+        decision = self.safety.decide(now, self._age("command", now))
         if decision.mode is not self._mode:
             self._transition(decision, now)
         if decision.mode is Mode.TRACK and fresh:
@@ -242,8 +267,8 @@ class Actuation:
             self.counters["commands"] += 1
             self._write(self.chain.command_to_ticks(cmd.action, dt), now)
         elif decision.mode is Mode.HOLD:
-            self._last_cmd_key = key  # a stale command never replays once commands resume
             self._hold_step(now)
+        self._check_dropped(now)
         return decision
 
     def _transition(self, decision: Decision, now: float) -> None:
@@ -299,9 +324,18 @@ class Actuation:
 
 
 def serve(
-    cfg: Config, port: str, connect: list[str], rig: str, stop: threading.Event, bus_factory=None
+    cfg: Config,
+    port: str,
+    connect: list[str],
+    rig: str,
+    stop: threading.Event,
+    bus_factory=None,
+    sim_clock: bool = False,
 ) -> int:
     """Open the bus and the session, run until ``stop``, torque off on every path. Returns an exit code.
+
+    ``sim_clock``: time the watchdogs and telemetry on the sim's published clock (a sim running
+    faster than real time), falling back to the wall clock until the first tick.
 
     Raises ``ServoBusError`` or ``BusError`` for problems found before the servos are powered
     (the CLI turns them into one-line errors with exit code 2).
@@ -309,15 +343,26 @@ def serve(
     from services.actuation.servo_bus import DynamixelServoBus
     from shared.bus import open_session
 
+    act = cfg.actuation
     make_bus = bus_factory or (
-        lambda: DynamixelServoBus(port, cfg.actuation.baud, [s.id for s in cfg.actuation.servos])
+        lambda: DynamixelServoBus(
+            port, act.baud, [s.id for s in act.servos], min_timeout_ms=act.status_timeout_ms
+        )
     )
     bus = make_bus()
     service = None
     try:
         session = open_session(connect=connect)
         with session:
-            service = Actuation(cfg, bus, session, rig)
+            clock, clock_sub = time.monotonic, None
+            if sim_clock:
+                from shared.bus import Subscriber
+                from shared.clock import SimClock
+
+                sc = SimClock()
+                clock_sub = Subscriber(session, "clock", rig, on_msg=lambda m: sc.on_tick(m.sim_time_ns))
+                clock = lambda: sc.now_ns() / 1e9  # noqa: E731
+            service = Actuation(cfg, bus, session, rig, clock=clock)
             try:
                 service.start()
                 log.info("actuation on %s: torque on, holding level until commands arrive", port)
@@ -330,6 +375,8 @@ def serve(
                     service.counters,
                 )
                 service.close()
+                if clock_sub is not None:
+                    clock_sub.close()
             return 1 if errors else 0
     finally:
         if service is None:  # never got as far as powering the servos, but be sure

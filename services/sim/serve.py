@@ -118,6 +118,8 @@ class SimServer:
             "render_ms_max": 0.0,
         }
         self._events: queue.Queue = queue.Queue(maxsize=1000)
+        self._dropped_seen = 0
+        self._dropped_alert_t = -1e9
         clock = self.now_ns
         self.pub_clock = Publisher(session, "clock", rig_name, clock=clock)
         self.pub_truth = Publisher(session, "truth", rig_name, clock=clock)
@@ -179,6 +181,18 @@ class SimServer:
         except ValueError as e:
             log.warning("fault ignored: %s", e)
             self.pub_alert.put(schemas.Alert(source="sim", level="warning", message=f"fault ignored: {e}"))
+
+    def _check_dropped(self) -> None:
+        """Say so (at most once a second) when undecodable payloads were dropped on our topics."""
+        subs = (self.sub_fault, self.sub_release)
+        dropped = sum(s.dropped for s in subs)
+        now = time.monotonic()
+        if dropped > self._dropped_seen and now - self._dropped_alert_t >= 1.0:
+            self._dropped_seen, self._dropped_alert_t = dropped, now
+            last = "; ".join(s.last_error for s in subs if s.last_error)
+            log.warning("dropped %d undecodable payload(s) so far: %s", dropped, last)
+            msg = f"dropped {dropped} undecodable payload(s) so far: {last}"
+            self.pub_alert.put(schemas.Alert(source="sim", level="warning", message=msg))
 
     # -- publishing ---------------------------------------------------------------------------
 
@@ -247,6 +261,8 @@ class SimServer:
                     else:
                         next_t[what] = t + period
                     self._emit(what)
+                    if what == "truth":
+                        self._check_dropped()
             if self.rtf == 0:
                 time.sleep(0)  # let the emulator thread at the Rig between steps
 

@@ -202,6 +202,8 @@ def test_garbage_and_out_of_range_commands_are_survived_and_clamped(rig):
     assert all(math.isfinite(v) for m in tilted for v in m.plate_rpy_rad)
     assert rig["act"].alive() and rig["sim"].alive()
     assert w.latest("telemetry").torque_on
+    said = [a for _, a in w.items("alert") if a.source == "actuation" and "undecodable" in a.message]
+    assert said, "actuation did not report the dropped payloads"
 
 
 def test_missing_serial_port_is_a_one_line_error(tmp_path):

@@ -92,6 +92,8 @@ def test_faults_releases_and_garbage_from_the_bus(router, procs, tmp_path, sessi
     for junk in (b"", b"\x00\x01garbage", b"\x93\xa8fault.v1"):
         pub_fault._pub.put(junk)
         pub_release._pub.put(junk)
+    junk_alert = w.wait("alert", lambda a: a.source == "sim" and "undecodable" in a.message, timeout_s=5)
+    assert junk_alert is not None, sim.output()
     t = time.monotonic()
     pub_fault.put(schemas.Fault(kind="servo_error", servo_ids=()))  # names no servo: refused, not fatal
     alert = w.wait(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -76,15 +77,27 @@ def test_fake_bus_torque_off_tries_every_servo_even_when_one_fails():
 # --- the service loop over a fake bus ---------------------------------------------------------------
 
 
+class FakeClock:
+    """The service's clock, moved by hand: arrival times and watchdogs follow it, not the wall."""
+
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
 @pytest.fixture
 def service(cfg):
-    """An Actuation over FakeServoBus and a standalone zenoh peer session (no router, no network)."""
+    """An Actuation over FakeServoBus, a fake clock and a standalone zenoh peer session (no network)."""
     from services.actuation.main import Actuation
     from shared.bus import Publisher, Subscriber, open_session
 
     session = open_session(connect=(), mode="peer")
     bus = FakeServoBus()
-    act = Actuation(cfg, bus, session, "unit")
+    clock = FakeClock()
+    act = Actuation(cfg, bus, session, "unit", clock=clock)
+    act.fake_clock = clock
     pubs = {n: Publisher(session, n, "unit") for n in ("command", "fault", "state")}
     alerts = Subscriber(session, "alert", "unit")
     try:
@@ -105,15 +118,21 @@ def _wait_for(cond, timeout_s=2.0):
     return False
 
 
+def _send(act, pub, msg, sub):
+    n = sub.received
+    pub.put(msg)
+    assert _wait_for(lambda: sub.received > n)
+
+
 def test_service_tilts_on_commands_clamps_bad_ones_and_holds_when_they_stop(service, cfg):
     act, bus, pubs, _ = service
+    clk = act.fake_clock
     level = act.chain.level_ticks().tolist()
     assert bus.torque == [True] * 6 and list(bus.writes[-1]) == level
-    now = 100.0
-    for k in range(5):
-        pubs["command"].put(schemas.Command(action=(5.0, -9.0)))
-        assert _wait_for(lambda k=k: act.sub_command.received > k)
-        act.step(now + 0.05 * k)
+    for _ in range(5):
+        clk.t += 0.05
+        _send(act, pubs["command"], schemas.Command(action=(5.0, -9.0)), act.sub_command)
+        act.step(clk.t)
     tilted = np.array(bus.writes[-1])
     assert act.chain.clipped >= 1 and not np.array_equal(tilted, level)
     # clamped: the very goals the extreme legal command (1, -1) gives through the same chain and timing
@@ -121,28 +140,49 @@ def test_service_tilts_on_commands_clamps_bad_ones_and_holds_when_they_stop(serv
     for dt in (cfg.actuation.command_timeout_s, 0.05, 0.05, 0.05, 0.05):
         expect = ref.command_to_ticks((1.0, -1.0), dt)
     assert np.array_equal(tilted, expect)
-    pubs["command"].put(schemas.Command(action=(float("nan"), 0.0)))
-    assert _wait_for(lambda: act.sub_command.received > 5)
-    act.step(now + 0.3)
+    clk.t += 0.05
+    _send(act, pubs["command"], schemas.Command(action=(float("nan"), 0.0)), act.sub_command)
+    act.step(clk.t)
     assert np.all(np.isfinite(bus.writes[-1]))
-    # no fresh command (the watchdog reads the real age of the last one): hold, ramping back to level
-    threading.Event().wait(cfg.actuation.command_timeout_s + 0.05)
-    t, n = now + 0.3, len(bus.writes)
-    d = act.step(t)
+    # the same command seen again is not fresh: no new write
+    n = len(bus.writes)
+    act.step(clk.t + 0.01)
+    assert len(bus.writes) == n
+    # no fresh command within the timeout: hold, ramping back to level within the rate limit
+    clk.t += cfg.actuation.command_timeout_s + 0.01
+    d = act.step(clk.t)
     assert d.mode is Mode.HOLD and bus.writes[-1] != tuple(level)  # the first hold step is a ramp step
     steps = []
-    while t < now + 1.0:
-        t += 0.01
-        act.step(t)
+    for _ in range(100):
+        clk.t += 0.01
+        act.step(clk.t)
         steps.append(np.abs(np.array(bus.writes[-1]) - level).max())
     assert list(bus.writes[-1]) == level and len(bus.writes) > n + 3
     assert all(b <= a for a, b in zip(steps, steps[1:], strict=False))  # monotone, no jump past level
+    assert act.counters["holds"] == 1
+
+
+def test_service_holds_on_invalid_state_and_resumes_when_it_is_valid(service, cfg):
+    act, bus, pubs, _ = service
+    clk = act.fake_clock
+    _send(act, pubs["state"], schemas.State(puck_valid=False, plate_valid=True), act.sub_state)
+    t_end = clk.t + cfg.actuation.state_timeout_s + 0.2
+    d = None
+    while clk.t < t_end:
+        clk.t += 0.05
+        _send(act, pubs["command"], schemas.Command(action=(0.5, 0.0)), act.sub_command)
+        d = act.step(clk.t)
+    assert d.mode is Mode.HOLD and "state" in d.reason
+    _send(act, pubs["state"], schemas.State(puck_valid=True, plate_valid=True), act.sub_state)
+    clk.t += 0.05
+    _send(act, pubs["command"], schemas.Command(action=(0.5, 0.0)), act.sub_command)
+    assert act.step(clk.t).mode is Mode.TRACK
 
 
 def test_service_hardware_error_turns_all_torque_off_and_alerts(service):
     act, bus, _, alerts = service
     bus.inject_error(4, 0x20)
-    act._telemetry(1.0, act.step(1.0))
+    act._telemetry(act.fake_clock.t, act.step(act.fake_clock.t))
     assert bus.torque == [False] * 6 and act.safety.faulted
     assert _wait_for(lambda: alerts.latest() is not None and alerts.latest().level == "error")
     assert "servo 4: overload" in alerts.latest().message
@@ -169,17 +209,20 @@ def test_service_buckle_moves_three_neutrals_and_clear_restores(service, cfg):
     assert np.array_equal(bus.writes[-1], level)
 
 
-def test_service_counts_and_drops_garbage_on_its_topics(service):
-    act, _, pubs, _ = service
-    from shared.topics import topic
-
-    raw = act.sub_command  # the subscriber decodes on zenoh's thread
-    session_pub = pubs["command"]._pub
-    session_pub.put(b"\x00garbage")
-    session_pub.put(schemas.Fault(kind="break").__class__.__name__.encode())
-    assert _wait_for(lambda: raw.dropped >= 2)
-    assert topic("command").type is schemas.Command
-    act.step(10.0)  # still steps
+def test_service_counts_drops_and_reports_garbage_on_its_topics(service):
+    act, bus, pubs, alerts = service
+    pubs["command"]._pub.put(b"\x00garbage")
+    pubs["fault"]._pub.put(b"")
+    pubs["command"]._pub.put(msgspec.msgpack.encode(schemas.Fault(kind="break")))  # the wrong type
+    assert _wait_for(lambda: act.sub_command.dropped == 2 and act.sub_fault.dropped == 1)
+    act.step(act.fake_clock.t)  # still steps, and says so
+    assert _wait_for(lambda: alerts.latest() is not None and "undecodable" in alerts.latest().message)
+    assert "dropped 3" in alerts.latest().message
+    _send(act, pubs["command"], schemas.Command(action=(0.2, 0.0)), act.sub_command)
+    act.fake_clock.t += 0.05
+    n = len(bus.writes)
+    act.step(act.fake_clock.t)
+    assert len(bus.writes) == n + 1  # and valid commands still drive the servos
 
 
 def test_dynamixel_bus_missing_port_is_a_clear_error(tmp_path):
