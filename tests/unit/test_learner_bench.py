@@ -1,0 +1,84 @@
+"""The planner benchmark's command and its FLOP count (figures themselves are not asserted: no timed tests)."""
+
+import json
+
+from typer.testing import CliRunner
+
+from services.cli import app
+from services.learner.planbench import plan_flops
+
+
+def test_flop_count_of_the_papers_size():
+    # per step and sample: 2·(2·(9·200 + 200·200)) both nets + 2·200 value out; 2·200·7 dynamics out
+    per_step = 2 * 2 * (9 * 200 + 200 * 200) + 2 * 200
+    assert plan_flops(4096, 20, (200, 200), with_states=True) == 4096 * 20 * (per_step + 2 * 200 * 7)
+    assert plan_flops(4096, 20, (200, 200), with_states=False) == 4096 * (20 * per_step + 19 * 2 * 200 * 7)
+    assert 13e9 < plan_flops(4096, 20, (200, 200), True) < 15e9  # ≈ 2 × the dynamics net's 7.2 GFLOP
+
+
+def test_bench_planner_prints_json_with_the_figures():
+    res = CliRunner().invoke(
+        app,
+        [
+            "bench",
+            "planner",
+            "--algo",
+            "maxdiff",
+            "--samples",
+            "64",
+            "--horizon",
+            "6",
+            "--iters",
+            "2",
+            "--no-realtime",
+            "--no-profile",
+            "--json",
+            "--set",
+            "learner.model_hidden=[32, 32]",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert out["algo"] == "maxdiff" and out["samples"] == 64
+    cpu = out["cpu"]
+    assert cpu["plan_ms"]["n"] == 2 and cpu["plan_ms"]["p99"] >= cpu["plan_ms"]["median"] > 0
+    assert cpu["gflops_per_s"] > 0 and "rollout" in cpu["breakdown_ms"]
+    assert "flop_formula" in out
+
+
+def test_bench_planner_realtime_search_reports_k_max():
+    res = CliRunner().invoke(
+        app,
+        [
+            "bench",
+            "planner",
+            "--samples",
+            "32",
+            "--horizon",
+            "4",
+            "--iters",
+            "2",
+            "--no-profile",
+            "--json",
+            "--rate-hz",
+            "0.5",
+            "--k-min",
+            "32",
+            "--k-max",
+            "64",
+            "--set",
+            "learner.model_hidden=[16, 16]",
+            "--set",
+            "learner.updates_per_step=1",
+        ],
+    )
+    # a 2 s period is generous for tiny nets, so the search must pass its first sizes
+    assert res.exit_code == 0, res.output
+    rt = json.loads(res.output)["realtime"]
+    assert rt["k_max"] == 64 and [t["samples"] for t in rt["tried"]] == [32, 64]
+
+
+def test_bench_planner_bad_input_is_one_clear_line():
+    res = CliRunner().invoke(app, ["bench", "planner", "--algo", "sac"])
+    assert res.exit_code == 2
+    assert "mppi or maxdiff" in res.output
