@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -167,10 +168,7 @@ def test_resume_from_a_periodic_checkpoint_drops_the_lost_steps(tmp_path):
     # stop between checkpoints as a crash would: steps 60..74 are logged but not checkpointed
     t.cfg = _cfg(75)
     t.train()
-    for stale in ("ckpt-000000075",):
-        import shutil
-
-        shutil.rmtree(run / "checkpoints" / stale)
+    shutil.rmtree(run / "checkpoints" / "ckpt-000000075")
     t2, agents = _trainer(_cfg(100), run, resume=True)
     t2.run()
     assert t2.resumed_from == 60
