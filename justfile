@@ -15,6 +15,14 @@ test *ARGS:
 bench *ARGS:
     for b in bench/bench_*.py; do echo "== $b"; {{venv}}/python "$b" {{ARGS}} || exit 1; done
 
+# start the sim rig's services and a default run, Ctrl-C stops all (lab: hw=1 port=/dev/ttyUSB0 camera=opencv:0)
+up *ARGS:
+    {{venv}}/python -m services.up {{ARGS}}
+
+# stop what `just up` started (its pid file)
+down *ARGS:
+    {{venv}}/python -m services.up down {{ARGS}}
+
 # lint with ruff
 lint:
     {{venv}}/ruff check shared services tests bench

@@ -1,0 +1,436 @@
+"""`just up` / `just down`: start the whole system on this machine, supervise it, stop it cleanly.
+
+    python -m services.up [hw=1 port=/dev/ttyUSB0 camera=opencv:0] [algo=mppi] [preset=cpu] [run=1]
+    python -m services.up down
+
+Simulated rig (default): router, sim serve (servos on a pseudo-terminal),
+perception (sim frames), actuation (on the sim's servo link), learner,
+supervisor; then a default run is started (``run=0`` skips it). Lab rig
+(``hw=1``): the same services without the sim, actuation on ``port``,
+perception on ``camera``, and the supervisor asks the operator for puck
+releases.
+
+Every process's output goes to ``<runs>/.up/<name>.log``; the pid file
+``<runs>/.up/up.pid`` lets ``down`` find this process. Ctrl-C (or ``down``)
+stops the run (its records are closed), then the services in reverse start
+order, each with SIGTERM and a deadline before SIGKILL, so actuation turns
+the servos' torque off on its way out.
+
+Restart policy (declared, not hand-coded per service): a service that dies
+on its own is restarted up to ``max_restarts`` times with a doubling backoff;
+the learner is restarted with ``--resume`` on the current run, so the run
+continues where it paused. The router is not restarted (everything else
+would have to reconnect anyway): its loss ends ``up``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+DEFAULTS = {
+    "hw": "0",
+    "port": "",
+    "camera": "",
+    "algo": "mppi",
+    "preset": "cpu",
+    "task": "",
+    "run": "1",
+    "rig": "sim",
+    "listen": "tcp/127.0.0.1:7447",
+    "runs": "runs",
+    "max_restarts": "3",
+    "device": "",
+}
+
+
+class UpError(RuntimeError):
+    pass
+
+
+def parse_args(argv: list[str]) -> tuple[str, dict[str, str]]:
+    """``[down] key=value ...`` (``--key=value`` and ``--key value`` too) → (action, options)."""
+    opts = dict(DEFAULTS)
+    action = "up"
+    it = iter(argv)
+    for a in it:
+        if a in ("up", "down"):
+            action = a
+            continue
+        if a in ("-h", "--help"):
+            action = "help"
+            continue
+        key, sep, val = a.lstrip("-").partition("=")
+        key = key.replace("-", "_")
+        if not sep:
+            if a.startswith("--"):
+                val = next(it, None)
+                if val is None:
+                    raise UpError(f"option {a} needs a value")
+            else:
+                raise UpError(f"expected key=value, got {a!r}")
+        if key not in DEFAULTS:
+            raise UpError(f"unknown option {key!r}; known: {', '.join(DEFAULTS)}")
+        opts[key] = val
+    for flag in ("hw", "run"):
+        if opts[flag] not in ("0", "1", "true", "false", "yes", "no"):
+            raise UpError(f"{flag} must be 0 or 1, got {opts[flag]!r}")
+    if truthy(opts["hw"]) and not opts["port"]:
+        raise UpError("hw=1 needs port=/dev/ttyUSB0 (the servo bus)")
+    try:
+        if int(opts["max_restarts"]) < 0:
+            raise ValueError
+    except ValueError:
+        raise UpError("max_restarts must be an integer >= 0") from None
+    return action, opts
+
+
+def truthy(v: str) -> bool:
+    return v in ("1", "true", "yes")
+
+
+def connect_of(listen: str) -> str:
+    """Where clients connect for a router listening on ``listen`` (0.0.0.0 → loopback)."""
+    return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+
+
+@dataclass
+class Service:
+    name: str
+    args: list[str]
+    restartable: bool = True
+    proc: subprocess.Popen | None = None
+    log: Path | None = None
+    restarts: int = 0
+    next_restart_at: float = 0.0
+    history: list[float] = field(default_factory=list)
+
+    def start(self, logs: Path, extra: list[str] | None = None) -> None:
+        self.log = logs / f"{self.name}.log"
+        f = open(self.log, "ab")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *self.args, *(extra or [])],
+            cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+            start_new_session=True,  # Ctrl-C reaches up.py only; it stops the children in order
+        )
+        f.close()
+        self.history.append(time.monotonic())
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=5)
+        return self.proc.returncode
+
+
+def plan_services(o: dict[str, str], link: Path) -> list[Service]:
+    hw = truthy(o["hw"])
+    c = ["--connect", connect_of(o["listen"])]
+    rig = ["--rig", o["rig"]]
+    runs_set = ["--set", f'supervisor.runs_dir="{o["runs"]}"']
+    out = [Service("router", ["router", "--listen", o["listen"]], restartable=False)]
+    if not hw:
+        out.append(Service("sim", ["sim", "serve", "--servo-link", str(link), "--preset", o["preset"], *c, *rig]))
+    perc = ["perception", "--preset", o["preset"], *c, *rig]
+    if o["camera"]:
+        perc += ["--source", o["camera"]]
+    out.append(Service("perception", perc))
+    out.append(Service("actuation", ["actuation", "--port", o["port"] if hw else str(link), "--preset", o["preset"],
+                                     *c, *rig]))
+    learner = ["learner", *c, *rig, *runs_set]
+    if o["device"]:
+        learner += ["--device", o["device"]]
+    out.append(Service("learner", learner))
+    sup = ["supervisor", "--preset", o["preset"], *c, *rig, "--runs-dir", o["runs"]]
+    if hw:
+        sup += ["--lab", "--set", 'supervisor.watched=["perception", "actuation", "learner"]']
+    out.append(Service("supervisor", sup))
+    return out
+
+
+class Up:
+    def __init__(self, o: dict[str, str]):
+        self.o = o
+        self.runs = Path(o["runs"])
+        self.dir = self.runs / ".up"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.pidfile = self.dir / "up.pid"
+        self.link = self.dir / "ttyDXL"
+        self.services = plan_services(o, self.link)
+        self.stopping = False
+        self.run_id: str | None = None
+        self.session = None
+
+    def _check_not_running(self) -> None:
+        if self.pidfile.exists():
+            try:
+                pid = json.loads(self.pidfile.read_text())["pid"]
+                os.kill(pid, 0)
+            except (ProcessLookupError, ValueError, KeyError, json.JSONDecodeError):
+                return  # stale
+            raise UpError(f"`just up` is already running (pid {pid}); `just down` stops it")
+
+    def _write_pidfile(self) -> None:
+        data = {"pid": os.getpid(), "children": {s.name: s.proc.pid for s in self.services if s.proc}}
+        tmp = self.pidfile.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data))
+        tmp.replace(self.pidfile)
+
+    def _wait_router(self, timeout_s: float = 30) -> None:
+        import socket
+
+        ep = connect_of(self.o["listen"])
+        host, _, port = ep.split("/", 1)[1].rpartition(":")
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with socket.socket() as sk:
+                sk.settimeout(0.3)
+                if sk.connect_ex((host.strip("[]"), int(port))) == 0:
+                    return
+            if not self.services[0].alive():
+                raise UpError(f"the router exited; see {self.services[0].log}")
+            time.sleep(0.1)
+        raise UpError(f"the router did not listen on {ep} within {timeout_s:.0f} s")
+
+    def start_all(self) -> None:
+        self._check_not_running()
+        logs = self.dir
+        router, *rest = self.services
+        router.start(logs)
+        self._write_pidfile()
+        self._wait_router()
+        for svc in rest:
+            if svc.name == "actuation" and not truthy(self.o["hw"]):
+                self._wait_link()
+            svc.start(logs)
+            self._write_pidfile()
+
+    def _wait_link(self, timeout_s: float = 60) -> None:
+        deadline = time.monotonic() + timeout_s
+        sim = next(s for s in self.services if s.name == "sim")
+        while not self.link.exists() and time.monotonic() < deadline:
+            if not sim.alive():
+                raise UpError(f"the sim exited; see {sim.log}")
+            time.sleep(0.1)
+        if not self.link.exists():
+            raise UpError(f"the sim's servo link {self.link} did not appear")
+
+    def _session(self):
+        if self.session is None:
+            from shared.bus import open_session
+
+            self.session = open_session(connect=[connect_of(self.o["listen"])])
+        return self.session
+
+    def _rpc(self, payload: dict, timeout_s: float = 3.0) -> dict:
+        from shared.bus import request
+        from shared.topics import query_key
+
+        return request(self._session(), query_key(self.o["rig"]), payload, timeout_s=timeout_s)
+
+    def wait_alive(self, timeout_s: float = 120) -> set[str]:
+        from shared.bus import alive_services
+
+        want = {s.name for s in self.services if s.name != "router"}
+        deadline = time.monotonic() + timeout_s
+        alive: set[str] = set()
+        while time.monotonic() < deadline and not self.stopping:
+            alive = alive_services(self._session(), self.o["rig"], timeout_s=1.0)
+            if want <= alive:
+                return alive
+            self.check_children()
+            time.sleep(0.5)
+        return alive
+
+    def start_run(self) -> dict:
+        req = {"op": "start", "algo": self.o["algo"], "preset": self.o["preset"]}
+        if self.o["task"]:
+            req["task"] = self.o["task"]
+        rep = self._rpc(req, timeout_s=10)
+        if not rep.get("ok"):
+            raise UpError(f"the supervisor refused the default run: {rep.get('error')}")
+        self.run_id = rep["run_id"]
+        return rep
+
+    def check_children(self) -> None:
+        """Restart services that died on their own (declared policy), give up on the router."""
+        now = time.monotonic()
+        for svc in self.services:
+            if self.stopping or svc.alive() or svc.proc is None:
+                continue
+            if not svc.restartable:
+                raise UpError(f"{svc.name} exited with {svc.proc.returncode}; see {svc.log}")
+            if svc.restarts >= int(self.o["max_restarts"]):
+                if svc.next_restart_at != math_inf:
+                    print(f"[up] {svc.name} exited ({svc.proc.returncode}) and has used its "
+                          f"{svc.restarts} restarts; see {svc.log}", flush=True)
+                    svc.next_restart_at = math_inf
+                continue
+            if svc.next_restart_at == 0.0:
+                backoff = min(2.0 ** svc.restarts, 30.0)
+                svc.next_restart_at = now + backoff
+                print(f"[up] {svc.name} exited ({svc.proc.returncode}); restarting in {backoff:.0f} s "
+                      f"(see {svc.log})", flush=True)
+            elif now >= svc.next_restart_at:
+                extra = []
+                if svc.name == "learner" and self.run_id:
+                    ckpt = self.runs / self.run_id / "learner"
+                    if (ckpt / "agent.pt").exists():
+                        extra = ["--resume", str(self.runs / self.run_id)]
+                svc.restarts += 1
+                svc.next_restart_at = 0.0
+                svc.start(self.dir, extra)
+                self._write_pidfile()
+
+    def shutdown(self) -> None:
+        self.stopping = True
+        if self.run_id is not None:
+            try:
+                self._rpc({"op": "stop"}, timeout_s=2.0)
+            except Exception:
+                pass  # the supervisor closes the records on SIGTERM too
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+        for svc in reversed(self.services):
+            rc = svc.stop()
+            if rc is not None:
+                print(f"[up] {svc.name} stopped ({rc})", flush=True)
+        try:
+            self.pidfile.unlink()
+        except FileNotFoundError:
+            pass
+
+
+math_inf = float("inf")
+
+
+def up(o: dict[str, str]) -> int:
+    u = Up(o)
+
+    def on_signal(signum, frame):
+        u.stopping = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        u.start_all()
+        mode = "lab rig" if truthy(o["hw"]) else "simulated rig"
+        print(f"[up] {mode}: {', '.join(s.name for s in u.services)} starting; logs in {u.dir}/", flush=True)
+        alive = u.wait_alive()
+        missing = {s.name for s in u.services if s.name != "router"} - alive
+        if u.stopping:
+            return 0
+        if missing:
+            print(f"[up] not alive yet: {', '.join(sorted(missing))} (see their logs)", flush=True)
+        if truthy(o["run"]):
+            rep = u.start_run()
+            print(f"[up] run {rep['run_id']} started ({o['algo']}, preset {o['preset']}): {rep['dir']}/", flush=True)
+        c = connect_of(o["listen"])
+        extra = "" if c == DEFAULTS["listen"] else f" --connect {c}"
+        print(
+            "[up] look with:\n"
+            f"       softstewart status{extra}        services: alive, rate, last error\n"
+            f"       softstewart run status{extra}    the run's phase and step\n"
+            f"       softstewart echo learner_stats{extra}\n"
+            f"       softstewart report {o['runs']}/<run id>   figures from the run directory\n"
+            "[up] Ctrl-C (or `just down`) stops everything",
+            flush=True,
+        )
+        while not u.stopping:
+            u.check_children()
+            time.sleep(0.2)
+        return 0
+    except UpError as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        return 2
+    except Exception as e:  # a bus error while starting: say it, then clean up
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        u.shutdown()
+        print("[up] all stopped", flush=True)
+
+
+def down(o: dict[str, str], timeout_s: float = 30.0) -> int:
+    """Stop what `up` started: SIGTERM to the up process (it stops the rest in order)."""
+    pidfile = Path(o["runs"]) / ".up" / "up.pid"
+    if not pidfile.exists():
+        print("nothing to stop: no `just up` is running (no pid file)")
+        return 0
+    try:
+        data = json.loads(pidfile.read_text())
+    except json.JSONDecodeError:
+        pidfile.unlink()
+        print("removed an unreadable pid file")
+        return 0
+    pid = data.get("pid")
+    try:
+        os.kill(pid, signal.SIGTERM)
+    except (ProcessLookupError, TypeError):
+        # up itself is gone: stop the children it recorded, if they are still ours
+        for name, cpid in (data.get("children") or {}).items():
+            if _is_ours(cpid):
+                os.kill(cpid, signal.SIGTERM)
+                print(f"stopped orphaned {name} ({cpid})")
+        pidfile.unlink(missing_ok=True)
+        return 0
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            print("stopped")
+            return 0
+        time.sleep(0.2)
+    print(f"error: `just up` (pid {pid}) did not stop within {timeout_s:.0f} s", file=sys.stderr)
+    return 1
+
+
+def _is_ours(pid) -> bool:
+    """A pid from the pid file still runs one of our services (pids get reused)."""
+    try:
+        cmd = Path(f"/proc/{int(pid)}/cmdline").read_bytes().split(b"\0")
+    except (OSError, ValueError):
+        return False
+    return b"services.cli" in cmd
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        action, o = parse_args(sys.argv[1:] if argv is None else argv)
+    except UpError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if action == "help":
+        print(__doc__)
+        print("options (key=value): " + ", ".join(f"{k}={v!r}" for k, v in DEFAULTS.items()))
+        return 0
+    if action == "down":
+        return down(o)
+    return up(o)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
