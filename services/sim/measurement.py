@@ -35,6 +35,8 @@ class Measurement:
         self._last = None  # (t, x, y) of the previous noisy frame
         self._vel = (0.0, 0.0)
         self.frames_made = 0
+        c = cfg
+        self._noise_scale = np.array([c.pos_noise_m] * 2 + [c.tilt_noise_rad] * 3)
 
     def reset(self, t_s: float, puck_xy, plate_rpy) -> None:
         """Forget the history; the newest frame is the given state, at rest, already delivered."""
@@ -47,41 +49,43 @@ class Measurement:
         self._next_t = t_s + self.period_s
 
     def record(self, t_s: np.ndarray, puck_xy: np.ndarray, plate_rpy: np.ndarray) -> None:
-        """Capture the frames that fall into this trace (times must be increasing, sampled finely)."""
+        """Capture the frames that fall into this trace (times increasing, on a uniform fine grid)."""
         n = len(t_s)
         if n == 0:
             return
-        t_end = float(t_s[-1])
+        t0, t_end = float(t_s[0]), float(t_s[-1])
         if self._next_t > t_end + 1e-12:
             return
-        times = np.arange(self._next_t, t_end + 1e-12, self.period_s)
-        if len(times) == 0:
-            return
-        self._next_t = float(times[-1]) + self.period_s
+        period = self.period_s
+        m = int((t_end - self._next_t) / period + 1e-9) + 1
+        times = [self._next_t + k * period for k in range(m)]
+        self._next_t = times[-1] + period
         # the substep at or just before each frame time (the camera's exposure instant)
-        idx = np.clip(np.searchsorted(t_s, times + 1e-12, side="right") - 1, 0, n - 1)
-        c = self.cfg
-        noise = self.rng.standard_normal((len(times), 5))
-        xy = puck_xy[idx] + c.pos_noise_m * noise[:, :2]
-        rpy = plate_rpy[idx] + c.tilt_noise_rad * noise[:, 2:]
+        h = (t_end - t0) / (n - 1) if n > 1 else 1.0
+        idx = [min(n - 1, max(0, int((tk - t0) / h + 1e-6))) for tk in times]
+        sel = np.empty((m, 5))
+        sel[:, :2] = puck_xy[idx]
+        sel[:, 2:] = plate_rpy[idx]
+        sel += self._noise_scale * self.rng.standard_normal((m, 5))
+        captured = t_s[idx].tolist()  # the substeps' own times: velocity differences stay exact
         a = self.alpha
         vx, vy = self._vel
         last = self._last
-        for k, tk in enumerate(times.tolist()):
-            x, y = float(xy[k, 0]), float(xy[k, 1])
+        frames = self.frames
+        for tk, (x, y, r, p, w) in zip(captured, sel.tolist(), strict=True):
             if last is not None and tk > last[0]:
                 dt = tk - last[0]
                 vx += a * ((x - last[1]) / dt - vx)
                 vy += a * ((y - last[2]) / dt - vy)
             last = (tk, x, y)
-            self.frames.append((tk, x, y, vx, vy, float(rpy[k, 0]), float(rpy[k, 1]), float(rpy[k, 2])))
+            frames.append((tk, x, y, vx, vy, r, p, w))
         self._last = last
         self._vel = (vx, vy)
-        self.frames_made += len(times)
+        self.frames_made += m
         # keep what a delayed read can still need, plus some slack
-        horizon = t_end - c.delay_s - 1.0
-        while len(self.frames) > 2 and self.frames[1][0] < horizon:
-            self.frames.popleft()
+        horizon = t_end - self.cfg.delay_s - 1.0
+        while len(frames) > 2 and frames[1][0] < horizon:
+            frames.popleft()
 
     def read(self, t_s: float) -> np.ndarray:
         """[x, y, vx, vy, roll, pitch, yaw] of the newest frame delivered by ``t_s`` (capture + delay)."""

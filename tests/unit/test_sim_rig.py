@@ -225,3 +225,17 @@ def test_randomise_perturbs_parameters_deterministically(cfg):
     assert a.natural_hz != c.natural_hz
     assert a.natural_hz != cfg.sim.strut.natural_hz
     assert _rig(cfg, 1).params.natural_hz == cfg.sim.strut.natural_hz  # off: exactly the config
+
+
+def test_any_step_length_is_accumulated_into_whole_substeps(cfg):
+    rig = _rig(cfg)
+    for _ in range(3):
+        rig.step(0.0015)
+    assert rig.t_s == pytest.approx(0.004)  # 4.5 ms asked: 4 substeps done, 0.5 ms carried over
+    rig.step(0.0005)
+    assert rig.t_s == pytest.approx(0.005)
+    rig.step(1.0)  # longer than one chunk
+    assert rig.t_s == pytest.approx(1.005) and len(rig.trace.t_s) == 1000
+    assert np.all(np.diff(rig.trace.t_s) > 0)
+    with pytest.raises(ValueError, match="dt_s"):
+        rig.step(float("nan"))
