@@ -177,12 +177,16 @@ class SoftStewartEnv(gym.Env):
         """Where the puck should be (plate frame, m); appears as obs[7:9] from the next observation."""
         self.setpoint_xy_m = np.array(self._check_xy((x, y), "setpoint"))
 
-    def release(self, x: float, y: float) -> None:
-        """Put the puck at rest at (x, y) m; the camera history restarts there (evaluation releases)."""
+    def release(self, x: float, y: float) -> np.ndarray:
+        """Put the puck at rest at (x, y) m (evaluation releases); returns the observation from there.
+
+        The camera history restarts at the release point, so no velocity spike follows.
+        """
         x, y = self._check_xy((x, y), "release point")
         self.rig.place_puck((x, y))
         t = self.rig.truth()
         self.measurement.reset(t.t_s, t.puck_xy_m, t.plate_rpy_rad)
+        return self._observe()
 
     def corner(self, k: int = 0) -> tuple[float, float]:
         """Corner k (0: +x, counter-clockwise) of the region the puck's centre can reach."""

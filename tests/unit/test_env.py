@@ -117,3 +117,21 @@ def test_control_rate_and_smoothing_come_from_the_config():
     _, _, _, _, info = env.step([1.0, 0.0])
     assert info["tilt_cmd_rad"][0] == pytest.approx(0.3 * cfg.actuation.tilt_max_rad)
     assert info["t_s"] == pytest.approx(1 / 15, abs=1e-3)
+
+
+def test_a_pickled_env_resumes_exactly():
+    import pickle
+
+    env = SoftStewartEnv(seed=2, start_xy=(0.1, -0.05))
+    env.inject("buckle")
+    for k in range(20):
+        env.step([np.sin(k), 0.3])
+    clone = pickle.loads(pickle.dumps(env))
+    acts = [np.array([0.2 * np.cos(k), -0.5]) for k in range(30)]
+    assert np.array_equal(_run(env, acts), _run(clone, acts))
+
+
+def test_release_returns_the_observation_at_the_release_point():
+    env = SoftStewartEnv(seed=0)
+    obs = env.release(0.07, 0.02)
+    assert obs.shape == (9,) and obs[:2] == pytest.approx([0.07, 0.02]) and obs[2:4].tolist() == [0.0, 0.0]
