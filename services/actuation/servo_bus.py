@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ ADDR_PRESENT_TEMPERATURE = 146
 MODE_EXTENDED_POSITION = 4
 CURRENT_MA_PER_UNIT = 2.69
 XM430_MODEL = 1020
+HW_ERROR_BITS = 0b0011_1101  # voltage, overheating, encoder, shock, overload: all an XM430 defines
 
 
 class ServoBusError(RuntimeError):
@@ -49,12 +51,6 @@ class ServoReadings:
     @property
     def any_error(self) -> bool:
         return any(self.hw_error)
-
-
-def _signed(value: int, nbytes: int) -> int:
-    bits = 8 * nbytes
-    value &= (1 << bits) - 1
-    return value - (1 << bits) if value >> (bits - 1) else value
 
 
 class ServoBus(ABC):
@@ -161,7 +157,7 @@ class DynamixelServoBus(ServoBus):
         min_timeout_ms: float = 50.0,
         poll_s: float = 0.001,
     ):
-        from dynamixel_sdk import GroupSyncRead, GroupSyncWrite, PacketHandler
+        from dynamixel_sdk import GroupSyncWrite, PacketHandler
 
         if not port:
             raise ServoBusError("no serial port given (--port PATH or actuation.port in the config)")
@@ -181,16 +177,7 @@ class DynamixelServoBus(ServoBus):
             self._safe_close()
             raise ServoBusError(f"cannot open serial port {port} at {baud} baud")
         self._sw = GroupSyncWrite(self._port, self._ph, ADDR_GOAL_POSITION, 4)
-        # two contiguous blocks: torque enable .. hardware error, and present current .. temperature
-        self._sr_state = GroupSyncRead(
-            self._port, self._ph, ADDR_TORQUE_ENABLE, ADDR_HW_ERROR - ADDR_TORQUE_ENABLE + 1
-        )
-        self._sr_motion = GroupSyncRead(
-            self._port, self._ph, ADDR_PRESENT_CURRENT, ADDR_PRESENT_TEMPERATURE - ADDR_PRESENT_CURRENT + 1
-        )
-        for i in self.ids:
-            self._sr_state.addParam(i)
-            self._sr_motion.addParam(i)
+        self._poll_s = poll_s
 
     def _check(self, what: str, dxl_id: int, result: int, error: int = 0) -> None:
         from dynamixel_sdk import COMM_SUCCESS
@@ -250,23 +237,69 @@ class DynamixelServoBus(ServoBus):
         if result != 0:
             raise ServoBusError(f"sync write of goals: {self._ph.getTxRxResult(result)}")
 
+    def _sync_read(self, what: str, addr: int, length: int) -> dict[int, bytes]:
+        """One sync read, each reply checked for its ID *and* its length.
+
+        The SDK's group read takes the first status packet with the right ID and
+        slices it to the expected length, so a late reply to an earlier request
+        (another address, another length) would be read as this one's data —
+        garbage that looks like hardware errors. Stray packets are skipped here.
+        """
+        ph, port = self._ph, self._port
+        result = ph.syncReadTx(port, addr, length, list(self.ids), len(self.ids), False)
+        if result != 0:
+            port.is_using = False
+            raise ServoBusError(f"sync read ({what}): {ph.getTxRxResult(result)}")
+        out: dict[int, bytes] = {}
+        for i in self.ids:
+            while True:
+                rx, result = ph.rxPacket(port, False)
+                if result != 0:
+                    self._drain()
+                    raise ServoBusError(f"sync read ({what}) servo {i}: {ph.getTxRxResult(result)}")
+                if rx[4] == i and (rx[5] | rx[6] << 8) == length + 4:
+                    break  # ID and length match: this servo's reply to this request
+            if rx[8] & 0x7F:
+                raise ServoBusError(f"sync read ({what}) servo {i}: {ph.getRxPacketError(rx[8])}")
+            out[i] = bytes(rx[9 : 9 + length])
+        return out
+
+    def _drain(self, quiet_s: float = 0.005, max_s: float = 0.05) -> None:
+        """After a failed exchange, discard whatever late replies are still arriving."""
+        t0 = last = time.monotonic()
+        while time.monotonic() - t0 < max_s and time.monotonic() - last < quiet_s:
+            if self._port.readPort(256):
+                last = time.monotonic()
+
     @_io
     def read(self) -> ServoReadings:
-        for what, group in (("state", self._sr_state), ("motion", self._sr_motion)):
-            result = group.txRxPacket()
-            if result != 0:
-                raise ServoBusError(f"sync read ({what}): {self._ph.getTxRxResult(result)}")
-        s, m = self._sr_state, self._sr_motion
+        n_state = ADDR_HW_ERROR - ADDR_TORQUE_ENABLE + 1
+        n_motion = ADDR_PRESENT_TEMPERATURE - ADDR_PRESENT_CURRENT + 1
+        st = self._sync_read("state", ADDR_TORQUE_ENABLE, n_state)
+        mo = self._sync_read("motion", ADDR_PRESENT_CURRENT, n_motion)
+
+        def field(block: dict[int, bytes], base: int, i: int, addr: int, size: int) -> int:
+            return int.from_bytes(block[i][addr - base : addr - base + size], "little", signed=size > 1)
+
+        torque = tuple(field(st, ADDR_TORQUE_ENABLE, i, ADDR_TORQUE_ENABLE, 1) for i in self.ids)
+        hw = tuple(field(st, ADDR_TORQUE_ENABLE, i, ADDR_HW_ERROR, 1) for i in self.ids)
+        if any(t > 1 for t in torque) or any(e & ~HW_ERROR_BITS for e in hw):
+            # values no XM430 reports: a corrupted exchange, not a servo fault
+            raise ServoBusError(f"implausible sync read (torque {torque}, hardware error {hw})")
         return ServoReadings(
             ids=self.ids,
-            position_ticks=tuple(_signed(m.getData(i, ADDR_PRESENT_POSITION, 4), 4) for i in self.ids),
+            position_ticks=tuple(
+                field(mo, ADDR_PRESENT_CURRENT, i, ADDR_PRESENT_POSITION, 4) for i in self.ids
+            ),
             current_ma=tuple(
-                round(_signed(m.getData(i, ADDR_PRESENT_CURRENT, 2), 2) * CURRENT_MA_PER_UNIT, 1)
+                round(field(mo, ADDR_PRESENT_CURRENT, i, ADDR_PRESENT_CURRENT, 2) * CURRENT_MA_PER_UNIT, 1)
                 for i in self.ids
             ),
-            temperature_c=tuple(int(m.getData(i, ADDR_PRESENT_TEMPERATURE, 1)) for i in self.ids),
-            hw_error=tuple(int(s.getData(i, ADDR_HW_ERROR, 1)) for i in self.ids),
-            torque_on=tuple(bool(s.getData(i, ADDR_TORQUE_ENABLE, 1)) for i in self.ids),
+            temperature_c=tuple(
+                field(mo, ADDR_PRESENT_CURRENT, i, ADDR_PRESENT_TEMPERATURE, 1) for i in self.ids
+            ),
+            hw_error=hw,
+            torque_on=tuple(bool(t) for t in torque),
         )
 
     @_io
