@@ -1,0 +1,113 @@
+"""`just up` (services/up.py) brings the simulated rig up with a run, and Ctrl-C / `down` bring it all down.
+
+The recipe is exercised through its module (what `just up` runs), with a
+private router port and runs directory so it cannot meet another instance.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from services.up import UpError, parse_args
+from tests.procs import REPO, free_port
+
+pytestmark = [pytest.mark.timeout(180)]
+
+
+def test_options_are_checked():
+    assert parse_args(["hw=1", "port=/dev/ttyUSB0", "camera=opencv:0"])[1]["camera"] == "opencv:0"
+    assert parse_args(["down", "runs=x"])[0] == "down"
+    for bad, msg in ((["hw=1"], "needs port"), (["colour=red"], "unknown option"), (["hw=2"], "0 or 1"),
+                     (["oops"], "key=value")):
+        with pytest.raises(UpError, match=msg):
+            parse_args(bad)
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    # a zombie child of ours counts as gone
+    try:
+        return open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "just down"])
+def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(tmp_path, how):
+    from shared.bus import Subscriber, open_session, request
+    from shared.topics import query_key
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    runs = tmp_path / "runs"
+    log = open(tmp_path / "up.out", "w")
+    up = subprocess.Popen([sys.executable, "-m", "services.up", f"listen={ep}", f"runs={runs}", "algo=pd",
+                           "preset=center"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    pidfile = runs / ".up" / "up.pid"
+    children = {}
+    try:
+        deadline = time.monotonic() + 120
+        out = ""
+        while time.monotonic() < deadline and up.poll() is None:
+            out = (tmp_path / "up.out").read_text()
+            if "Ctrl-C" in out:
+                break
+            time.sleep(0.3)
+        assert "Ctrl-C" in out and "started" in out, out
+        children = json.loads(pidfile.read_text())["children"]
+        assert set(children) == {"router", "sim", "perception", "actuation", "learner", "supervisor"}
+        with open_session(connect=[ep]) as s:
+            truth = Subscriber(s, "truth", "sim")
+            t0 = time.monotonic()
+            st = {}
+            while time.monotonic() - t0 < 60:
+                st = request(s, query_key("sim"), {"op": "status"})
+                if st.get("step", 0) >= 5:
+                    break
+                time.sleep(0.3)
+            assert st["state"] == "train" and st["step"] >= 5, st
+            assert truth.latest() is not None and all(truth.latest().torque_on)
+            run_dir = runs / st["run_id"]
+            if how == "ctrl-c":
+                up.send_signal(signal.SIGINT)
+            else:
+                down = subprocess.Popen([sys.executable, "-m", "services.up", "down", f"runs={runs}"], cwd=REPO,
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            seen_off = False
+            while up.poll() is None and time.monotonic() - t0 < 120:
+                m = truth.latest(max_age_s=0.5)
+                seen_off |= m is not None and m.torque_on and not any(m.torque_on)
+                time.sleep(0.02)
+            truth.close()
+        assert up.wait(30) == 0
+        if how == "just down":
+            assert down.wait(30) == 0 and "stopped" in down.stdout.read()
+        assert seen_off, "the sim never saw the servos' torque off before it stopped"
+        assert all(_gone(pid) for pid in children.values())
+        assert not pidfile.exists()
+        assert json.loads((run_dir / "run.json").read_text())["status"] == "stopped"
+        assert (run_dir / "transitions.jsonl").read_text().count("\n") >= 5
+        # `down` with nothing running says so
+        p = subprocess.run([sys.executable, "-m", "services.up", "down", f"runs={runs}"], cwd=REPO,
+                           capture_output=True, text=True, timeout=30)
+        assert p.returncode == 0 and "nothing to stop" in p.stdout
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait(10)
+        for pid in children.values():
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        log.close()
