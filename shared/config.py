@@ -215,6 +215,8 @@ class CameraConfig(_Section):
     base_tag_xy_m: tuple[float, float] = (-0.40, 0.0)  # tag centre in the base frame
     puck_above_plate_m: NonNegFloat = 0.02  # the puck's visible rim circle above the plate surface
     noise_std: NonNegFloat = 2.0  # sim: sensor noise, grey levels (1 sigma)
+    mount_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # sim: camera mount misalignment
+    mount_xy_m: tuple[float, float] = (0.0, 0.0)  # sim: camera offset from above the base centre
 
 
 class PerceptionConfig(_Section):

@@ -101,6 +101,10 @@ class Estimator:
         self.last_stage_ms = (0.0, 0.0)  # (tags + plate pose, puck) of the last frame
         self.stats = Stats()
 
+    def close(self) -> None:
+        """Free the tag detector now (it is also freed when the estimator is collected)."""
+        self.tags.close()
+
     def _pose(self, found: dict[int, TagPose], tag_id: int, t_ns: int) -> TagPose | None:
         if tag_id in found:
             self._held[tag_id] = (found[tag_id], t_ns)

@@ -64,7 +64,7 @@ class PerceptionService:
                 break
 
     def close(self) -> None:
-        for f in (self.pub.close, self.token.undeclare, self.camera.close):
+        for f in (self.pub.close, self.token.undeclare, self.camera.close, self.estimator.close):
             try:
                 f()
             except Exception:

@@ -19,6 +19,7 @@ y down on the printed tag, z into it). A tag is glued flat on its plane with
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,31 +60,63 @@ def plate_pose(top: TagPose, base: TagPose, cam: CameraConfig) -> PlatePose:
     return PlatePose(R_cam_plate, centre, R_base_plate, euler_from_rotation(R_base_plate))
 
 
+def make_detector(perc: PerceptionConfig):
+    """A pupil-apriltags tag36h11 Detector with the configured settings (free it with ``destroy_detector``)."""
+    from pupil_apriltags import Detector
+
+    return Detector(
+        families="tag36h11",
+        nthreads=perc.nthreads,
+        quad_decimate=perc.quad_decimate,
+        quad_sigma=perc.quad_sigma,
+        refine_edges=1,
+        decode_sharpening=perc.decode_sharpening,
+    )
+
+
+def destroy_detector(det) -> None:
+    """Free a Detector's C side in the safe order, and disarm its own ``__del__``.
+
+    pupil-apriltags' ``__del__`` frees the tag families before the detector, whose
+    destructor still reads them: an intermittent segfault, typically at interpreter
+    exit. Freeing the detector first, then the families, is the apriltag library's
+    documented order.
+    """
+    ptr = getattr(det, "tag_detector_ptr", None)
+    if ptr is None:
+        return
+    det.tag_detector_ptr = None  # the library's __del__ now does nothing
+    libc = det.libc
+    libc.apriltag_detector_destroy.restype = None
+    libc.apriltag_detector_destroy(ptr)
+    for family, tf in det.tag_families.items():
+        fn = getattr(libc, f"{family}_destroy")
+        fn.restype = None
+        fn(tf)
+    det.tag_families = {}
+
+
 class TagTracker:
     """Finds the top and base tags in each frame; remembers where they were to search there first."""
 
     def __init__(self, cam: CameraConfig, perc: PerceptionConfig, K: np.ndarray):
-        from pupil_apriltags import Detector
-
         self.cam, self.perc = cam, perc
         self.K = np.asarray(K, float)
         self.sizes = {cam.top_tag_id: cam.top_tag_size_m, cam.base_tag_id: cam.base_tag_size_m}
         if len(self.sizes) != 2:
             raise ValueError("camera.top_tag_id and camera.base_tag_id must differ")
-        self._det = Detector(
-            families="tag36h11",
-            nthreads=perc.nthreads,
-            quad_decimate=perc.quad_decimate,
-            quad_sigma=perc.quad_sigma,
-            refine_edges=1,
-            decode_sharpening=perc.decode_sharpening,
-        )
+        self._det = make_detector(perc)
+        # runs when the tracker is collected, or at interpreter exit before module teardown
+        self._finalizer = weakref.finalize(self, destroy_detector, self._det)
         self._last: dict[int, np.ndarray] = {}  # tag id → last corners (full-frame px)
         self.full_searches = 0
         self.roi_searches = 0
 
     def reset(self) -> None:
         self._last.clear()
+
+    def close(self) -> None:
+        self._finalizer()
 
     def detect(self, frame: RectifiedView | np.ndarray) -> dict[int, TagPose]:
         """Poses of the configured tags in the frame (a view, or an undistorted uint8 H×W image), by id."""

@@ -1,7 +1,10 @@
 """The sim's camera: ground truth (plate pose, puck position) → a grayscale frame with real AprilTags.
 
 A pinhole camera (intrinsics from ``CameraConfig``) hangs ``height_above_base_m``
-above the base, looking straight down; image +u is base +x, image +v is base −y.
+above the base, looking down; image +u is base +x, image +v is base −y, up to
+the mount's misalignment (``camera.mount_rpy_rad``, ``camera.mount_xy_m``; zero
+by default), which perception must not care about: it measures the plate
+relative to the base tag, not to the camera.
 The scene is two planes, each a precomputed texture projected by a homography:
 
 * the base plane (z = 0): a table, the base plate and the base tag (tag36h11,
@@ -83,7 +86,9 @@ class Renderer:
         self.cfg = cfg
         self.w, self.h = cam.width, cam.height
         self.K = camera_matrix(cfg)
-        self.cam_pos = np.array([0.0, 0.0, cam.height_above_base_m])
+        # a real camera is never mounted exactly square to the base: the mount's error is configurable
+        self.cam_pos = np.array([cam.mount_xy_m[0], cam.mount_xy_m[1], cam.height_above_base_m])
+        self.R_base_cam = rotation(*cam.mount_rpy_rad) @ R_BASE_CAM
         self.plate_z0_m = neutral_plate_height_m(cfg)
         if self.plate_z0_m >= cam.height_above_base_m - 0.05:
             raise ValueError("camera.height_above_base_m must be well above the top plate")
@@ -210,14 +215,14 @@ class Renderer:
 
     def _plane_homography(self, R_base_plane: np.ndarray, origin_base: np.ndarray) -> np.ndarray:
         """Homography from plane coordinates (x, y, 1) to image pixels."""
-        R_cam_base = R_BASE_CAM.T
+        R_cam_base = self.R_base_cam.T
         Rc = R_cam_base @ R_base_plane
         t = R_cam_base @ (np.asarray(origin_base, float) - self.cam_pos)
         return self.K @ np.column_stack([Rc[:, 0], Rc[:, 1], t])
 
     def project(self, p_base: np.ndarray) -> np.ndarray:
         """Pixel (u, v) of base-frame points (..., 3)."""
-        p = (np.asarray(p_base, float) - self.cam_pos) @ R_BASE_CAM  # = R_cam_base @ (p - C)
+        p = (np.asarray(p_base, float) - self.cam_pos) @ self.R_base_cam  # = R_cam_base @ (p - C)
         uvw = p @ self.K.T
         return uvw[..., :2] / uvw[..., 2:3]
 
@@ -276,7 +281,7 @@ class Renderer:
         h = self.cfg.camera.puck_above_plate_m
         p_rim = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], h])
         p_floor = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], 0.0])
-        depth = self.cam_pos[2] - p_rim[2]
+        depth = float(self.R_base_cam[:, 2] @ (p_rim - self.cam_pos))
         r_px = self.puck_r_m * self.cfg.camera.fx / depth
         S = 16  # cv2 shift=4: 1/16 px precision
 

@@ -166,3 +166,25 @@ def test_lens_distortion_from_the_calibration_is_undone(cfg, renderer):
             err_without.append(np.hypot(*(np.array(b.puck_xy_m) - xy)))
     assert np.mean(err_with) < 0.003 and np.mean(tilt_with) < 0.5
     assert not err_without or np.mean(err_without) > 2 * np.mean(err_with)
+
+
+def test_a_misaligned_camera_does_not_change_the_plate_relative_to_the_base(cfg):
+    """The plate is measured against the base tag: a camera mounted askew must not bias roll/pitch/yaw."""
+    from shared.config import replace
+
+    askew = replace(
+        cfg, **{"camera.mount_rpy_rad": (2 * DEG, -3 * DEG, 6 * DEG), "camera.mount_xy_m": (0.02, -0.015)}
+    )
+    r = Renderer(askew, seed=5)
+    est = Estimator(askew, camera_matrix(askew))
+    traj = trajectory(30, seed=2)
+    states = run(est, r, traj)
+    assert all(s.plate_valid and s.puck_valid for s in states)
+    tilt = np.array(
+        [
+            np.degrees(np.abs(np.array(s.plate_rpy_rad) - rpy))
+            for s, (rpy, _, _) in zip(states, traj, strict=True)
+        ]
+    )
+    puck = [np.hypot(*(np.array(s.puck_xy_m) - xy)) for s, (_, xy, _) in zip(states, traj, strict=True)]
+    assert tilt.mean(axis=0).max() < 0.5 and np.mean(puck) < 0.003

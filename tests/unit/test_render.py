@@ -25,7 +25,11 @@ def renderer(cfg):
 def detector():
     from pupil_apriltags import Detector
 
-    return Detector(families="tag36h11", nthreads=1, quad_decimate=2.0)
+    from services.perception.tags import destroy_detector
+
+    det = Detector(families="tag36h11", nthreads=1, quad_decimate=2.0)
+    yield det
+    destroy_detector(det)  # the library's own destructor can segfault
 
 
 def test_frame_has_the_configured_size_and_changes_with_the_plate(renderer, cfg):
