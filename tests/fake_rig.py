@@ -1,0 +1,54 @@
+"""A stand-in for sim + perception + actuation, for tests of the learner and supervisor alone.
+
+    python -m tests.fake_rig --connect tcp/HOST:PORT [--seconds S]
+
+Publishes States at 60 Hz of a puck that the latest Command accelerates
+(a ≈ k·g·sin(tilt), as on the plate) and declares liveliness for "sim",
+"perception" and "actuation", so a supervisor watching those runs its run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import threading
+import time
+
+from shared import schemas as s
+from shared.bus import Publisher, Subscriber, declare_alive, open_session
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--seconds", type=float, default=0.0)
+    ap.add_argument("--rig", default="sim")
+    a = ap.parse_args()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with open_session(connect=[a.connect]) as sess:
+        tokens = [declare_alive(sess, a.rig, n) for n in ("sim", "perception", "actuation")]
+        pub = Publisher(sess, "state", a.rig)
+        cmd = Subscriber(sess, "command", a.rig)
+        x, y, vx, vy = 0.05, -0.03, 0.0, 0.0
+        dt = 1 / 60
+        t0 = time.monotonic()
+        while not stop.is_set() and (a.seconds <= 0 or time.monotonic() - t0 < a.seconds):
+            c = cmd.latest(max_age_s=0.2)
+            roll, pitch = (0.14 * c.action[0], 0.14 * c.action[1]) if c else (0.0, 0.0)
+            vx = 0.99 * vx + 0.8 * 9.81 * math.sin(pitch) * dt
+            vy = 0.99 * vy - 0.8 * 9.81 * math.sin(roll) * dt
+            x = max(-0.18, min(0.18, x + vx * dt))
+            y = max(-0.18, min(0.18, y + vy * dt))
+            pub.put(s.State(capture_stamp_ns=time.time_ns(), puck_xy_m=(x, y), puck_vel_mps=(vx, vy),
+                            plate_rpy_rad=(roll, pitch, 0.0), puck_valid=True, plate_valid=True))
+            stop.wait(dt)
+        for t in tokens:
+            t.undeclare()
+        cmd.close()
+
+
+if __name__ == "__main__":
+    main()
