@@ -6,13 +6,14 @@ several repeats of the env alone (smooth exploratory actions that keep the
 puck moving, walls included), of the rig alone (physics without chain,
 measurement or reward), and of the env closed-loop with the PD baseline.
 
-    .venv/bin/python bench/bench_sim.py [--steps 1000] [--repeats 5]
+    .venv/bin/python bench/bench_sim.py [--steps 500] [--repeats 7]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -69,8 +70,8 @@ def bench_pd(cfg, steps: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=1000, help="control steps per repeat")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=500, help="control steps per repeat")
+    ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
 
     from shared.config import load_config
@@ -88,12 +89,16 @@ def main() -> None:
         fn(cfg, min(100, args.steps))  # warm-up
         runs = [fn(cfg, args.steps) for _ in range(args.repeats)]
         out[f"{name}_steps_per_s"] = round(statistics.median(runs), 1)
+        # on a shared machine the best repeat is the least disturbed estimate of the code's own speed
+        out[f"{name}_steps_per_s_best"] = round(max(runs), 1)
         out[f"{name}_steps_per_s_all"] = [round(r, 1) for r in runs]
     out["control_steps_per_s"] = out["env_steps_per_s"]
     out["real_time_factor"] = round(out["env_steps_per_s"] / cfg.task.control_hz, 1)
     out["target_steps_per_s"] = 1000
     out["goal_steps_per_s"] = 5000
     out["meets_target"] = out["env_steps_per_s"] >= 1000
+    out["load_avg_1min"] = round(os.getloadavg()[0], 2)  # other processes sharing the CPU skew the figures
+    out["cpus"] = os.cpu_count()
     print(json.dumps(out))
 
 

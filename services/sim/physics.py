@@ -31,9 +31,13 @@ Model (cheap by design: no 6-DoF forward kinematics per substep):
   least-squares fit of the struts' effective lengths through the rigid
   model's linearised Jacobian, so a soft or cut strut pulls less, asymmetric
   weights couple roll and pitch, and three buckled struts leave a
-  near-singular platform. The missing ball joints add systematic errors to
-  that target: a tilt gain, roll/pitch coupling, a level offset and yaw that
-  grows with tilt. Each DOF then follows a lightly damped second-order
+  near-singular platform (their servos barely move the plate; how they
+  buckled biases it, and their load makes it wander). The plate's weight
+  sags each strut by its share over its stiffness. The missing ball joints
+  add systematic errors to that target: a tilt gain (from the struts'
+  bending resistance, so it changes, unevenly, when struts soften or are
+  cut), roll/pitch coupling, a level offset and yaw that grows with tilt.
+  Each DOF then follows a lightly damped second-order
   response (``natural_hz`` scaled by the square root of its stiffness,
   ``damping_ratio``), integrated exactly per substep through its complex
   mode (vectorised over the chunk), so fast commands make the plate ring;
