@@ -7,7 +7,9 @@ returns. Validity:
 
 * ``plate_valid``: both tags seen in this frame, or a lost one seen within
   ``perception.tag_hold_s`` (its last pose stands in; a tag flickering for a
-  frame should not make the platform drop to level).
+  frame should not make the platform drop to level). The base tag, fixed under
+  the camera, is looked for every ``perception.base_tag_every_n``-th frame only
+  (every frame while it is lost); in between its last measured pose is used.
 * ``puck_valid``: the plate is valid, the puck was found in this frame and its
   ray hit lies on the plate. When it is not, the last position is kept in the
   message (flagged invalid) and the velocity filter restarts on reacquisition.
@@ -94,6 +96,8 @@ class Estimator:
         self.puck = PuckDetector(self.cam, self.perc, cfg.geometry.puck_radius_m, self.K)
         self.vel = VelocityFilter(self.perc.vel_filter_hz)
         self._held: dict[int, tuple[TagPose, int]] = {}  # tag id → (pose, capture ns)
+        self._frame_i = 0
+        self._base_failed = True
         self._last_xy = (0.0, 0.0)
         self._last_rpy = (0.0, 0.0, 0.0)
         self.last_plate: PlatePose | None = None
@@ -121,7 +125,17 @@ class Estimator:
         if gray.ndim == 3:
             gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
         view = self.rectifier.view(gray)
-        found = self.tags.detect(view)
+        # the base does not move under a fixed camera: re-measure it every n-th frame, or until found again
+        base_id = self.cam.base_tag_id
+        base_due = (
+            self._base_failed or base_id not in self._held or self._frame_i % self.perc.base_tag_every_n == 0
+        )
+        self._frame_i += 1
+        found = self.tags.detect(view, None if base_due else {self.cam.top_tag_id})
+        if base_due:
+            self._base_failed = base_id not in found
+        else:
+            found[base_id] = self._held[base_id][0]  # last measured, not lost: as good as fresh
         t_tags = time.perf_counter()
         top = self._pose(found, self.cam.top_tag_id, capture_stamp_ns)
         base = self._pose(found, self.cam.base_tag_id, capture_stamp_ns)

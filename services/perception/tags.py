@@ -118,13 +118,18 @@ class TagTracker:
     def close(self) -> None:
         self._finalizer()
 
-    def detect(self, frame: RectifiedView | np.ndarray) -> dict[int, TagPose]:
-        """Poses of the configured tags in the frame (a view, or an undistorted uint8 H×W image), by id."""
+    def detect(self, frame: RectifiedView | np.ndarray, ids: set[int] | None = None) -> dict[int, TagPose]:
+        """Poses of the configured tags (or of ``ids`` among them) in the frame, by id.
+
+        ``frame`` is a view, or an undistorted uint8 H×W image.
+        """
         if isinstance(frame, np.ndarray):
             frame = RectifiedView(frame, None)
+        wanted = set(self.sizes) if ids is None else set(ids) & set(self.sizes)
         found: dict[int, TagPose] = {}
         h, w = frame.shape
-        for tag_id, corners in list(self._last.items()):
+        for tag_id in wanted & set(self._last):
+            corners = self._last[tag_id]
             m = self.perc.tag_roi_margin_px
             u0, v0 = np.floor(corners.min(axis=0)).astype(int) - m
             u1, v1 = np.ceil(corners.max(axis=0)).astype(int) + m
@@ -135,13 +140,17 @@ class TagTracker:
             for p in self._run(frame.crop(u0, v0, u1, v1), (u0, v0)):
                 if p.tag_id == tag_id:
                     found[tag_id] = p
-        missing = set(self.sizes) - set(found)
+        missing = wanted - set(found)
         if missing:
             self.full_searches += 1
             for p in self._run(frame.full(), (0, 0)):
                 if p.tag_id in missing and p.tag_id not in found:
                     found[p.tag_id] = p
-        self._last = {i: p.corners_px for i, p in found.items()}
+        for tag_id in wanted:
+            if tag_id in found:
+                self._last[tag_id] = found[tag_id].corners_px
+            else:
+                self._last.pop(tag_id, None)
         return found
 
     def _run(self, img: np.ndarray, offset: tuple[int, int]) -> list[TagPose]:

@@ -188,3 +188,24 @@ def test_a_misaligned_camera_does_not_change_the_plate_relative_to_the_base(cfg)
     )
     puck = [np.hypot(*(np.array(s.puck_xy_m) - xy)) for s, (_, xy, _) in zip(states, traj, strict=True)]
     assert tilt.mean(axis=0).max() < 0.5 and np.mean(puck) < 0.003
+
+
+def test_base_tag_is_remeasured_every_nth_frame_and_its_loss_still_counts(cfg, renderer):
+    est = Estimator(cfg, camera_matrix(cfg))
+    n = cfg.perception.base_tag_every_n
+    img = renderer.render((1 * DEG, -1 * DEG, 0.0), (0.0, 0.05))
+    frame_ns = int(1e9 / FPS)
+    for i in range(3 * n):
+        assert est.process(img, i * frame_ns).plate_valid
+    assert est.tags.full_searches == 1  # the first frame found both
+    assert est.tags.roi_searches == (3 * n - 1) + (3 - 1)  # top every frame after the first, base every n-th
+    bx, by = cfg.camera.base_tag_xy_m
+    u, v = renderer.project(np.array([bx, by, 0.0]))
+    covered = img.copy()
+    cv2.rectangle(covered, (int(u) - 55, int(v) - 55), (int(u) + 55, int(v) + 55), 60, -1)
+    t = 3 * n * frame_ns
+    states = [
+        est.process(covered, t + k * frame_ns) for k in range(n + int(cfg.perception.tag_hold_s * FPS) + 2)
+    ]
+    assert states[0].plate_valid and not states[-1].plate_valid  # held briefly, then lost
+    assert est.process(img, t + 100 * frame_ns).plate_valid  # found again at once
