@@ -146,12 +146,17 @@ def test_scripted_teleop_tilts_the_plate_and_it_returns_to_level_when_commands_s
     assert any(a.source == "actuation" and "holding level" in a.message for _, a in w.items("alert", t0))
 
 
-def test_sigterm_to_actuation_turns_all_six_servos_off(rig):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_actuation_turns_all_six_servos_off(rig, sig):
+    from shared.bus import alive_services, open_session
+
     w = rig["watch"]
-    assert all(w.latest("truth").torque_on)
+    assert w.wait("truth", lambda m: all(m.torque_on), timeout_s=3.0, since=time.monotonic()) is not None
+    with open_session(connect=[rig["router"]]) as s:
+        assert {"sim", "actuation"} <= alive_services(s, "sim")
     _publish(rig["pubs"]["command"], (0.5, 0.5), 0.5)
     t = time.monotonic()
-    rig["act"].signal(signal.SIGTERM)
+    rig["act"].signal(sig)
     assert rig["act"].wait(10) == 0, rig["act"].output()
     off = w.wait("truth", lambda m: m.torque_on == (False,) * 6, timeout_s=3.0, since=t)
     assert off is not None, rig["act"].output()
@@ -218,3 +223,43 @@ def test_missing_serial_port_is_a_one_line_error(tmp_path):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "does not exist" in lines[0] and "Traceback" not in out.stderr
     assert not Path(tmp_path / "ttyNONE").exists()
+
+
+def test_an_exception_in_the_loop_still_turns_every_servo_off(router):
+    """serve() with a bus whose goal write blows up mid-run: the error propagates, torque goes off first."""
+    from services.actuation.main import serve
+    from services.actuation.servo_bus import FakeServoBus
+
+    class Exploding(FakeServoBus):
+        def write_goals(self, ticks):
+            if len(self.writes) >= 3:
+                raise RuntimeError("bug in the loop")
+            super().write_goals(ticks)
+
+    bus = Exploding()
+    bus.fail_torque_ids = set()
+    stop = threading.Event()
+    done = {}
+
+    def target():
+        try:
+            serve(CFG, "fake", [router], "exploding", stop, bus_factory=lambda: bus)
+        except RuntimeError as e:
+            done["error"] = str(e)
+
+    th = threading.Thread(target=target)
+    th.start()
+    from shared.bus import Publisher, open_session
+
+    with open_session(connect=[router]) as s:
+        pub = Publisher(s, "command", "exploding")
+        for _ in range(100):
+            if "error" in done:
+                break
+            pub.put(schemas.Command(action=(0.3, 0.1)))
+            time.sleep(0.05)
+    stop.set()
+    th.join(10)
+    assert not th.is_alive()
+    assert done.get("error") == "bug in the loop"
+    assert bus.torque == [False] * 6 and bus.closed
