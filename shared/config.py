@@ -86,9 +86,7 @@ class ActuationConfig(_Section):
     buckle_servo_ids: tuple[int, ...] = (1, 3, 5)  # three of six
     buckle_offset_rad: float = 240 * DEG  # paper: neutral points extended by 240°
     tick_limit: Annotated[int, Meta(gt=0, le=1_048_575)] = 16_384  # |goal - neutral| cap, ticks
-    status_timeout_ms: PosFloat = (
-        50.0  # least wait for a servo's status packet (the SDK assumes a 16 ms USB latency)
-    )
+    status_timeout_ms: PosFloat = 50.0  # least wait for a servo's status packet (the SDK assumes a 16 ms USB latency)
     bus_failures_to_fault: PosInt = 10  # consecutive failed bus reads/writes before torque off and a fault
 
 
@@ -117,12 +115,8 @@ class TaskConfig(_Section):
     eval_skip_s: NonNegFloat = 0.0  # omitted from evaluation metrics at the start of each setpoint
     eval_protocol: Literal["corners", "grid"] = "corners"
     eval_grid_points: PosInt = 98
-    eval_wall_margin_m: NonNegFloat = (
-        0.005  # evaluation points keep this clear of the wall (beyond the puck radius)
-    )
-    eval_level_s: NonNegFloat = (
-        1.0  # before each evaluation release: zero command this long, so the plate starts level
-    )
+    eval_wall_margin_m: NonNegFloat = 0.005  # evaluation points keep this clear of the wall (beyond the puck radius)
+    eval_level_s: NonNegFloat = 1.0  # before each evaluation release: zero command this long, so the plate starts level
 
 
 class PuckConfig(_Section):
@@ -160,9 +154,7 @@ class StrutConfig(_Section):
     unbuckle_extension_m: PosFloat = 0.008
     buckled_slope: UnitFloat = 0.1  # fraction of further extension a buckled strut still passes on
     buckled_stiffness: Annotated[float, Meta(gt=0, le=1.0)] = 0.15  # relative axial stiffness
-    buckle_noise_m: NonNegFloat = (
-        0.002  # load-dependent jitter of a buckled strut (1 sigma, 0.2 s correlation)
-    )
+    buckle_noise_m: NonNegFloat = 0.002  # load-dependent jitter of a buckled strut (1 sigma, 0.2 s correlation)
     buckle_bias_m: NonNegFloat = 0.01  # how it buckled: a length bias drawn at each snap (1 sigma)
     break_servo_ids: tuple[int, ...] = (2, 4, 6)  # which struts `break` cuts by default
     broken_stiffness: tuple[float, ...] = (0.45, 0.3, 0.2)  # relative stiffness of each cut strut
@@ -236,17 +228,13 @@ class PerceptionConfig(_Section):
     decode_sharpening: NonNegFloat = 0.25
     max_hamming: NonNegInt = 1  # reject tag decodes with more corrected bits
     min_decision_margin: NonNegFloat = 20.0  # reject weak tag decodes
-    tag_roi_margin_px: PosInt = (
-        40  # search a tag this far around its last corners first (it moves < 10 px a frame)
-    )
+    tag_roi_margin_px: PosInt = 40  # search a tag this far around its last corners first (it moves < 10 px a frame)
     tag_hold_s: NonNegFloat = 0.1  # a lost tag's last pose stands in for this long (then plate invalid)
     base_tag_every_n: PosInt = 3  # the base is fixed under the camera: re-measure its tag every n-th frame
     puck_search_px: PosInt = 80  # search window half-size around the last puck
     puck_radius_tol: Annotated[float, Meta(gt=0, lt=1)] = 0.2  # accepted rim radius: expected ± this fraction
     hough_edge_threshold: PosFloat = 120.0  # Canny high threshold (HoughCircles param1)
-    hough_min_score: Annotated[float, Meta(gt=0, le=1)] = (
-        0.75  # HOUGH_GRADIENT_ALT circle perfectness (param2)
-    )
+    hough_min_score: Annotated[float, Meta(gt=0, le=1)] = 0.75  # HOUGH_GRADIENT_ALT circle perfectness (param2)
     vel_filter_hz: PosFloat = 8.0  # low-pass cutoff on the finite-difference puck velocity
 
 
@@ -290,9 +278,7 @@ class SupervisorConfig(_Section):
     liveness_grace_s: PosFloat = 0.2
     fault_at_step: NonNegInt = 0  # 0: no scheduled fault
     fault_kind: Literal["buckle", "break"] = "buckle"
-    alpha_hold_frac: UnitFloat = (
-        0.5  # MaxDiff alpha stays at learner.alpha for this fraction of task.train_steps
-    )
+    alpha_hold_frac: UnitFloat = 0.5  # MaxDiff alpha stays at learner.alpha for this fraction of task.train_steps
     alpha_decay: Literal["cosine", "linear", "none"] = "cosine"  # then falls to 0 at the last step this way
     watched: tuple[str, ...] = ("sim", "perception", "actuation", "learner")
     runs_dir: str = "runs"
