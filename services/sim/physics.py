@@ -168,6 +168,7 @@ class Rig:
         self._modal_key = None
         self._times_cache: dict[int, np.ndarray] = {}
         self._decay_cache: dict[int, np.ndarray] = {}
+        self._linear_cache: dict = {}
         self._weights_key = None
         self._thermal_dt_s = 0.0
         self.puck = PuckModel(p.puck, self.h)
@@ -419,16 +420,7 @@ class Rig:
         sc = self.cfg.sim.strut
         # servos and struts
         pos = self._servo_trajectory(n)
-        rest = self._rest_lengths(pos)
-        if self.buckled.any():
-            # a buckled HSA's shape depends on how it buckled (a bias drawn at the snap) and wanders
-            # with the load (an AR(1) jitter with a 0.2 s correlation time, whatever the chunk length)
-            rho = math.exp(-n * self.h / _BUCKLE_NOISE_TAU_S)
-            jitter = sc.buckle_noise_m * math.sqrt(1 - rho * rho) * self.rng.standard_normal(6)
-            self._buckle_noise_m = np.where(self.buckled, rho * self._buckle_noise_m + jitter, 0.0)
-            eff = hsa.effective_lengths(rest, self.buckled, sc) + self._buckle_noise_m + self._buckle_bias_m
-        else:
-            eff = hsa.effective_lengths(rest, self.buckled, sc)
+        buckled_any = bool(self.buckled.any())
         cut = self.broken_stiffness < 1.0
         key = (
             self.wear,
@@ -443,10 +435,30 @@ class Rig:
             )
             self._weights_key = key
         weights = self._weights
+        M, lam, lam2, a, beta, pw_cache, sag = self._modal(weights)
 
         # plate: static target per substep, then each DOF's damped mode, exactly per substep
-        M, lam, lam2, a, beta, pw_cache, sag = self._modal(weights)
-        target = (eff - (self.L0 + sag)) @ M.T + self.offset3  # (n, 3)
+        if buckled_any:
+            rest = self._rest_lengths(pos)
+            # a buckled HSA's shape depends on how it buckled (a bias drawn at the snap) and wanders
+            # with the load (an AR(1) jitter with a 0.2 s correlation time, whatever the chunk length)
+            rho = math.exp(-n * self.h / _BUCKLE_NOISE_TAU_S)
+            jitter = sc.buckle_noise_m * math.sqrt(1 - rho * rho) * self.rng.standard_normal(6)
+            self._buckle_noise_m = np.where(self.buckled, rho * self._buckle_noise_m + jitter, 0.0)
+            eff = hsa.effective_lengths(rest, self.buckled, sc) + self._buckle_noise_m + self._buckle_bias_m
+            target = (eff - (self.L0 + sag)) @ M.T + self.offset3  # (n, 3)
+            rest_end = rest[-1]
+        else:
+            # no buckling: servo ticks → rest length → plate target is one affine map
+            lin = self._linear_cache.get((key, self._rest_c0.tobytes()))
+            if lin is None:
+                A = M * self._rest_c1  # (3, 6)
+                c = M @ (self._rest_c0 - self.L0 - sag) + self.offset3
+                lin = self._linear_cache[(key, self._rest_c0.tobytes())] = (A.T.copy(), c)
+                if len(self._linear_cache) > 64:
+                    self._linear_cache.clear()
+            target = pos @ lin[0] + lin[1]
+            rest_end = self._rest_lengths(pos[-1])
         pw = pw_cache.get(n)
         if pw is None:
             pw = a[None, :] ** np.arange(1, n + 1)[:, None]
@@ -472,13 +484,13 @@ class Rig:
 
         # commit state
         self.pos_ticks = pos[-1]
-        self._rest_len = rest[-1]
+        self._rest_len = rest_end
         self.q, self.qd = q[-1].copy(), 2.0 * (lam * m[-1]).real
         t0 = self.t_s
         self._k += n
         was = self.buckled
-        if was.any() or hsa.neighbour_extension(rest[-1]).max() > sc.buckle_extension_m:
-            self.buckled = hsa.update_buckled(rest[-1], was, sc)
+        if buckled_any or hsa.neighbour_extension(rest_end).max() > sc.buckle_extension_m:
+            self.buckled = hsa.update_buckled(rest_end, was, sc)
         if self.buckled is not was and (self.buckled != was).any():
             snapped = self.buckled & ~was
             self._buckle_bias_m = np.where(
@@ -488,7 +500,7 @@ class Rig:
             )
         # loads (servo currents, heating) are computed when asked for, when a cut strut needs to
         # know which way it is loaded, and about once a sim second for the thermal model
-        self._load_args = (rest[-1], weights)
+        self._load_args = (rest_end, weights)
         self._loads_fresh = False
         self._thermal_dt_s += n * self.h
         if self._thermal_dt_s >= 1.0 or cut.any():
