@@ -103,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         "frames": a.frames,
         "size": [cfg.camera.width, cfg.camera.height],
         "cpu": cpu,
+        "loadavg_1min_at_end": round(os.getloadavg()[0], 2),  # other work on the machine skews the timings
         "noise_std": a.noise,
         "quad_decimate": cfg.perception.quad_decimate,
         "render_ms": {"p50": q(render_ms, 50), "p99": q(render_ms, 99), "max": round(max(render_ms), 3)},
