@@ -192,18 +192,21 @@ class ZenohCamera(Camera):
         self._sub = Subscriber(session, "frame", rig, on_msg=self._on_frame)
 
     def _on_frame(self, msg) -> None:  # zenoh's thread: a size check and a hand-over only
-        ok = (
-            msg.encoding == "mono8"
-            and msg.width > 0
-            and msg.height > 0
-            and len(msg.data) == msg.width * msg.height
-        )
+        problem = ""
+        if (
+            msg.encoding != "mono8"
+            or msg.width <= 0
+            or msg.height <= 0
+            or len(msg.data) != msg.width * msg.height
+        ):
+            problem = f"frame {msg.width}x{msg.height} with {len(msg.data)} bytes of {msg.encoding}"
+        elif (msg.width, msg.height) != (self.cam.width, self.cam.height):
+            # the intrinsics are for the configured size: another size would give wrong poses
+            problem = f"frame is {msg.width}x{msg.height}, camera.width/height say {self.cam.width}x{self.cam.height}"
         with self._cond:
-            if not ok:
+            if problem:
                 self.bad += 1
-                self.last_error = (
-                    f"frame {msg.width}x{msg.height} with {len(msg.data)} bytes of {msg.encoding}"
-                )
+                self.last_error = problem
                 return
             self._msg_seq += 1
             if self._pending is not None:

@@ -44,10 +44,11 @@ class PerceptionService:
         st = self.estimator.stats
         ms = np.array(st.process_ms[-max(n, 1) :]) if st.process_ms else np.zeros(1)
         bad = self.camera.bad + getattr(self.camera, "undecodable", 0)
+        why = f" (last: {self.camera.last_error})" if self.camera.bad and self.camera.last_error else ""
         return (
             f"perception: {n / dt_s:.1f} states/s, process p50 {np.percentile(ms, 50):.1f} ms "
             f"p99 {np.percentile(ms, 99):.1f} ms, plate valid {st.plate_valid}/{st.frames}, "
-            f"puck valid {st.puck_valid}/{st.frames}, skipped {self.camera.skipped}, bad frames {bad}"
+            f"puck valid {st.puck_valid}/{st.frames}, skipped {self.camera.skipped}, bad frames {bad}{why}"
         )
 
     def run(self, stop: threading.Event, seconds: float = 0.0, report_every_s: float = 5.0) -> None:

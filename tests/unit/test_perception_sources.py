@@ -121,3 +121,33 @@ def test_intrinsics_come_from_the_file_when_configured(tmp_path):
     assert np.allclose(got.K, K) and got.source.endswith("cam.yaml")
     plain = intrinsics(load_config().camera)
     assert plain.source == "config" and plain.K[0, 0] == load_config().camera.fx and not plain.dist.any()
+
+
+def test_zenoh_source_keeps_the_newest_good_frame_and_counts_the_rest():
+    """One standalone zenoh session publishing to itself: no router needed."""
+    from services.perception.camera import ZenohCamera
+    from shared.bus import Publisher, encode, open_session
+    from shared.schemas import Command, Frame
+    from shared.topics import topic
+
+    cam_cfg = replace(load_config(), **{"camera.width": 8, "camera.height": 4}).camera
+    with open_session(connect=[], mode="peer") as session:
+        cam = ZenohCamera(session, "unit", cam_cfg)
+        try:
+            pub = Publisher(session, "frame", "unit")
+            key = topic("frame").key("unit")
+            session.put(key, b"\x93garbage")
+            session.put(key, encode(Command()))
+            pub.put(Frame(capture_stamp_ns=11, width=8, height=4, data=bytes(31)))  # one byte short
+            pub.put(Frame(capture_stamp_ns=12, width=4, height=8, data=bytes(32)))  # not the configured size
+            for stamp in (13, 14):
+                pub.put(Frame(capture_stamp_ns=stamp, width=8, height=4, data=bytes([stamp]) * 32))
+            f = cam.read(2.0)
+            while f is not None and f.capture_stamp_ns != 14:  # 13 may or may not be skipped
+                f = cam.read(2.0)
+            assert f is not None and f.image.shape == (4, 8) and f.image[0, 0] == 14
+            assert cam.bad == 2 and cam.undecodable == 2
+            assert "camera.width/height say 8x4" in cam.last_error
+            pub.close()
+        finally:
+            cam.close()
