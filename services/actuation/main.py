@@ -63,6 +63,7 @@ class Actuation:
         self._last_cmd_t: float | None = None
         self._last_write_t = -1e9
         self._bus_failures = 0
+        self.bus_lost = ""  # set when the bus keeps failing: the loop ends, the service exits non-zero
         self._alert_times: dict[str, float] = {}
 
         # arrival times on the service's own clock (wall, or the sim's when it follows the sim clock)
@@ -147,8 +148,9 @@ class Actuation:
         self.counters["bus_errors"] += 1
         self._bus_failures += 1
         self.alert("error", what, now, key="bus")
-        if self._bus_failures >= self.act.bus_failures_to_fault and not self.safety.faulted:
-            self._enter_fault(f"servo bus failing: {what}", now)
+        if self._bus_failures >= self.act.bus_failures_to_fault and not self.bus_lost:
+            self.bus_lost = f"{self._bus_failures} bus failures in a row, last: {what}"
+            self._enter_fault(f"servo bus lost ({self.bus_lost})", now)
 
     def _enter_fault(self, reason: str, now: float) -> None:
         self.safety.latch(reason)
@@ -298,7 +300,7 @@ class Actuation:
     def run(self, stop: threading.Event) -> None:
         period_tel = 1.0 / self.act.telemetry_hz
         next_tel = self.clock()
-        while not stop.is_set():
+        while not stop.is_set() and not self.bus_lost:
             now = self.clock()
             if self._wake.wait(max(0.0, min(LOOP_PERIOD_S, next_tel - now))):
                 self._wake.clear()
@@ -377,7 +379,9 @@ def serve(
                 service.close()
                 if clock_sub is not None:
                     clock_sub.close()
-            return 1 if errors else 0
+            if service.bus_lost:
+                log.error("servo bus lost: %s", service.bus_lost)
+            return 1 if errors or service.bus_lost else 0
     finally:
         if service is None:  # never got as far as powering the servos, but be sure
             bus.set_torque(False)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import os
+import termios
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -115,7 +116,10 @@ def _io(method):
     def wrapper(self, *args, **kw):
         try:
             return method(self, *args, **kw)
-        except OSError as e:  # pyserial's SerialException is an OSError
+        except (
+            OSError,
+            termios.error,
+        ) as e:  # pyserial's SerialException is an OSError; tcflush raises termios.error
             self._port.is_using = False
             raise ServoBusError(f"{self.port_name}: {e}") from None
 

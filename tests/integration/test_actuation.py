@@ -263,3 +263,17 @@ def test_an_exception_in_the_loop_still_turns_every_servo_off(router):
     assert not th.is_alive()
     assert done.get("error") == "bug in the loop"
     assert bus.torque == [False] * 6 and bus.closed
+
+
+def test_losing_the_servo_bus_ends_actuation_with_an_error_not_a_traceback(rig):
+    w = rig["watch"]
+    t = time.monotonic()
+    rig["sim"].stop()  # the pty goes away under the running service
+    rc = rig["act"].wait(15)
+    out = rig["act"].output()
+    assert rc == 1, out
+    assert "servo bus lost" in out and "Traceback" not in out
+    assert (
+        w.wait("alert", lambda a: a.source == "actuation" and "bus lost" in a.message, 2.0, since=t)
+        is not None
+    )
