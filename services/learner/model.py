@@ -30,6 +30,8 @@ from torch import nn
 OBS_DIM = 9
 ACT_DIM = 2
 PRED_DIMS = 7  # dims 0..6 are predicted; 7, 8 (setpoint) are carried
+OUT_INIT = 3e-3
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # a collapsing variance would make the NLL unbounded
 
 
 def mlp(n_in: int, hidden: Sequence[int], n_out: int) -> nn.Sequential:
@@ -56,6 +58,12 @@ class DynamicsModel(nn.Module):
         self.dyn = mlp(n_in, self.hidden, PRED_DIMS)
         self.val = mlp(n_in, self.hidden, 1)
         self.log_std = nn.Parameter(torch.zeros(PRED_DIMS))
+        # small output layers: an untrained model predicts "nothing moves, nothing is worth
+        # anything", so the first plans are the noise around a zero action, not arbitrary pushes
+        with torch.no_grad():
+            for out in (self.dyn[-1], self.val[-1]):
+                out.weight.uniform_(-OUT_INIT, OUT_INIT)
+                out.bias.uniform_(-OUT_INIT, OUT_INIT)
         self.register_buffer("s_mean", torch.zeros(OBS_DIM))
         self.register_buffer("s_std", torch.ones(OBS_DIM))
         self.register_buffer("d_mean", torch.zeros(PRED_DIMS))
@@ -97,8 +105,9 @@ class DynamicsModel(nn.Module):
         s, a, r, s2 = batch["obs"], batch["act"], batch["rew"], batch["next_obs"]
         d_n, q_n = self.forward(s, a)
         target_d = (s2[:, :PRED_DIMS] - s[:, :PRED_DIMS] - self.d_mean) / self.d_std
-        inv_var = torch.exp(-2.0 * self.log_std)
-        nll = (0.5 * (d_n - target_d) ** 2 * inv_var + self.log_std).sum(-1).mean()
+        log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        inv_var = torch.exp(-2.0 * log_std)
+        nll = (0.5 * (d_n - target_d) ** 2 * inv_var + log_std).sum(-1).mean()
         nll = nll + 0.5 * PRED_DIMS * math.log(2 * math.pi)
         with torch.no_grad():
             # SARSA bootstrap with the next action actually taken; rows whose next

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+DELTA_STD_FLOOR = 1e-4  # m, m/s, rad per step: far below any real motion of the puck or plate
 _FIELDS = ("obs", "act", "rew", "next_obs", "next_act", "has_next")
 
 
@@ -43,14 +44,14 @@ class _Running:
         self.s1 += x
         self.s2 += x * x
 
-    def mean_std(self, floor: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    def mean_std(self, floor: float = 1e-6, below: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std; a std under ``floor`` (a constant dim) is replaced by ``below``."""
         if self.n == 0:
-            return np.zeros_like(self.s1), np.ones_like(self.s1)
+            return np.zeros_like(self.s1), np.full_like(self.s1, below)
         mean = self.s1 / self.n
         var = np.maximum(self.s2 / self.n - mean * mean, 0.0)
         std = np.sqrt(var)
-        # a constant dim (the setpoint on the centre task) is left unscaled
-        return mean, np.where(std > floor, std, 1.0)
+        return mean, np.where(std > floor, std, below)
 
 
 class ReplayBuffer:
@@ -109,8 +110,10 @@ class ReplayBuffer:
         return {f: torch.as_tensor(getattr(self, f)[idx], device=device) for f in _FIELDS}
 
     def normaliser(self) -> dict[str, Any]:
+        # a constant input (the setpoint on the centre task) is left unscaled; a constant Δs
+        # gets a small scale, so the net's residual on it is tiny in physical units
         s_mean, s_std = self.obs_stats.mean_std()
-        d_mean, d_std = self.delta_stats.mean_std(floor=1e-9)
+        d_mean, d_std = self.delta_stats.mean_std(floor=DELTA_STD_FLOOR, below=DELTA_STD_FLOOR)
         _, r_std = self.rew_stats.mean_std(floor=1e-6)
         return {"s_mean": s_mean, "s_std": s_std, "d_mean": d_mean, "d_std": d_std, "r_std": float(r_std[0])}
 

@@ -2,9 +2,19 @@
 
 import numpy as np
 import pytest
+import torch
 
 from services.learner.factory import make_agent
 from shared.config import load_config, replace
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # tiny nets gain nothing from intra-op threads, and on a busy CPU their barriers stall
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def cfg_for(algo, **over):
@@ -109,7 +119,6 @@ def test_buffer_holds_the_whole_run():
 
 
 def test_cuda_without_gpu_is_a_clear_error():
-    import torch
 
     if torch.cuda.is_available():
         pytest.skip("a GPU is present")

@@ -8,6 +8,15 @@ from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RolloutEng
 from services.learner.replay import ReplayBuffer
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    # tiny nets gain nothing from intra-op threads, and on a busy CPU their barriers stall
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def random_model(seed=0):
     torch.manual_seed(seed)
     m = DynamicsModel((32, 32))
@@ -99,6 +108,7 @@ def test_model_learns_a_linear_system():
         opt.step()
     s = torch.zeros(1, 9)
     with torch.no_grad():
-        d = m.predict_next(s, torch.tensor([[1.0, 1.0]]))[0] - s[0]
-    assert float(d[0]) == pytest.approx(0.01, abs=0.002)
-    assert float(d[1]) == pytest.approx(-0.02, abs=0.002)
+        d = m.predict_next(s, torch.tensor([[0.5, -0.5]]))[0] - s[0]
+    assert float(d[0]) == pytest.approx(0.005, abs=0.001)
+    assert float(d[1]) == pytest.approx(0.01, abs=0.001)
+    assert float(d[2:7].abs().max()) < 0.002  # dims that never move stay put

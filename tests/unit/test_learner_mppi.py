@@ -7,6 +7,15 @@ from services.learner.maxdiff import MaxDiff, trajectory_entropy
 from services.learner.mppi import MPPI
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    # tiny nets gain nothing from intra-op threads, and on a busy CPU their barriers stall
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def integrator(x, u):
     return x + 0.1 * u  # x' = x + 0.1 u, one state per action dim
 
