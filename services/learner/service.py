@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -270,6 +271,13 @@ class LearnerService:
         return replace(cfg, **over)
 
     def _build_agent(self, cfg: Config):
+        if cfg.learner.threads == 0 and not cfg.learner.device.startswith("cuda"):
+            # two compute threads (planning, training) share the cores: torch's default of one
+            # intra-op thread per core each oversubscribes them, and its spinning workers then make
+            # a plan several times slower on a busy host (measured: 8x at 256 samples on 2 cores)
+            import torch
+
+            torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
         if self._make_agent is not None:
             return self._make_agent(cfg)
         from services.learner.factory import make_agent
