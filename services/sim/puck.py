@@ -140,14 +140,21 @@ class PuckModel:
         self.wall_hits += hits
 
 
+_PI6, _PI3 = math.pi / 6, math.pi / 3
 _NORMALS = tuple(
     (math.cos(math.pi / 6 + k * math.pi / 3), math.sin(math.pi / 6 + k * math.pi / 3)) for k in range(6)
 )
 
 
 def _walls(x, y, vx, vy, A, e1, keep_t, rest):
-    """Project onto every violated wall (adjacent normals are 60° apart, so one pass suffices)."""
-    for nx, ny in _NORMALS:
+    """Project onto every violated wall; only the wall facing the puck and its two neighbours can be.
+
+    Adjacent normals are 60° apart, so projecting onto one never pushes the
+    centre back out through the other: one pass suffices.
+    """
+    k = math.floor((math.atan2(y, x) - _PI6) / _PI3 + 0.5) % 6  # the wall whose normal is nearest the direction
+    for j in (k, (k + 1) % 6, (k + 5) % 6):
+        nx, ny = _NORMALS[j]
         d = x * nx + y * ny - A
         if d > 0.0:
             x -= d * nx
