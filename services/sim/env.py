@@ -20,7 +20,11 @@ webcam pipeline would deliver (noise and delay, ``services.sim.measurement``).
 
 Beyond gymnasium: ``set_setpoint(x, y)``, ``inject(fault, level=None)``
 ("buckle", "break", "wear", "clear"), ``release(x, y)`` (puck at rest at a
-point, for evaluation releases), and the ground truth in ``info``.
+point, for evaluation releases; returns the observation there),
+``observe()``, ``corner(k)``, the ground truth in ``info`` (``puck_xy_m``,
+``puck_vel_mps``, ``plate_rpy_rad``, ``t_s``, ``error_m``, ``clipped``, …)
+and the parts themselves: ``env.rig`` (``services.sim.physics.Rig``),
+``env.chain``, ``env.measurement``.
 """
 
 from __future__ import annotations
