@@ -233,6 +233,7 @@ class SimServer:
         h = rig.h
         next_t = {k: rig.t_s for k in self.periods}
         wall0, sim0 = time.monotonic(), rig.t_s
+        self.epoch_ns = time.time_ns() - int(round(sim0 * 1e9))  # sim time starts at the wall time of now
         while not stop.is_set():
             while True:
                 try:

@@ -223,6 +223,14 @@ def test_missing_serial_port_is_a_one_line_error(tmp_path):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "does not exist" in lines[0] and "Traceback" not in out.stderr
     assert not Path(tmp_path / "ttyNONE").exists()
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "actuation"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=30,
+    )
+    assert out.returncode == 2 and "no serial port given" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_an_exception_in_the_loop_still_turns_every_servo_off(router):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import signal
 import time
 
@@ -66,6 +67,8 @@ def test_serves_frames_truth_clock_and_six_servos_in_real_time(router, procs, tm
     assert port.openPort()
     try:
         ph = PacketHandler(2.0)
+        port.writePort(bytes(random.Random(1).randrange(256) for _ in range(5000)))  # line noise
+        time.sleep(0.2)
         assert [ph.ping(port, i)[:2] for i in range(1, 7)] == [(1020, 0)] * 6
         assert ph.write1ByteTxRx(port, 1, 64, 1) == (0, 0)
         assert w.wait("truth", lambda m: m.torque_on[0], timeout_s=2.0, since=time.monotonic()) is not None
