@@ -14,7 +14,9 @@ the CPU preset) and measures for ``--seconds``:
   Sync Write of Goal Position; each learner Command names the capture stamp of
   the frame behind its state (sim clock, mapped to wall time with the sim's
   Clock messages), and is matched to the first goal write after it arrives;
-* the parts: capture → state (perception), capture → command publish.
+* the parts: capture → state (perception), capture → command publish;
+* with ``--concurrency-only``: plan latency with and without a training
+  thread running ``update()`` back to back, in one process, no bus.
 
     .venv/bin/python bench/bench_control_loop.py [--seconds 30] [--algo mppi] [--preset cpu] [--set k=v ...]
 
@@ -167,6 +169,88 @@ def summary_ms(a_ns) -> dict:
             "p99": round(pct(a, 99), 2), "max": round(float(a.max()), 2)}
 
 
+def concurrency(preset: str, sets: list[str], plans: int = 60) -> dict:
+    """Plan latency of the learner's design in one process, without the bus: idle vs. while training.
+
+    The control thread plans at the task rate while a training thread runs
+    ``update()`` back to back (the worst case; the service does at most one per
+    transition), exactly as the learner service splits them.
+    """
+    import tomllib
+
+    from services.learner.factory import make_agent
+    from shared.config import load_config
+
+    over = {}
+    for kv in sets:
+        k, _, v = kv.partition("=")
+        try:
+            over[k] = tomllib.loads(f"v = {v}")["v"]
+        except tomllib.TOMLDecodeError:
+            over[k] = v
+    cfg = load_config(preset, overrides=over)
+    import torch
+
+    if cfg.learner.threads == 0:
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
+    agent = make_agent(cfg)
+    rng = np.random.default_rng(0)
+    obs = np.zeros(9)
+    for _ in range(max(cfg.learner.batch_size, cfg.learner.learning_starts) + 10):
+        nxt = obs + rng.normal(0, 0.01, 9)
+        nxt[7:9] = 0
+        agent.observe(obs, rng.uniform(-1, 1, 2), -1.0, nxt)
+        obs = nxt
+    period = 1.0 / cfg.task.control_hz
+
+    def plan_run(n):
+        out, misses = [], 0
+        t_next = time.perf_counter()
+        for _ in range(n):
+            t0 = time.perf_counter()
+            agent.act(obs, explore=True)
+            dt = time.perf_counter() - t0
+            out.append(dt * 1e3)
+            misses += dt > period
+            t_next += period
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+        return out, misses
+
+    agent.act(obs)  # first plan pays for allocation
+    idle, idle_miss = plan_run(plans)
+    stop = threading.Event()
+    updates = [0]
+
+    def train():
+        while not stop.is_set():
+            agent.update()
+            updates[0] += 1
+
+    th = threading.Thread(target=train, daemon=True)
+    t0 = time.perf_counter()
+    th.start()
+    busy, busy_miss = plan_run(plans)
+    stop.set()
+    th.join(30)
+    wall = time.perf_counter() - t0
+
+    def fig(a):
+        return {"p50": round(pct(a, 50), 2), "p99": round(pct(a, 99), 2), "max": round(max(a), 2)}
+
+    return {
+        "samples": cfg.learner.samples,
+        "horizon": cfg.learner.horizon,
+        "updates_per_call": cfg.learner.updates_per_step,
+        "torch_threads": torch.get_num_threads(),
+        "period_ms": round(period * 1e3, 1),
+        "plan_ms_idle": fig(idle),
+        "plan_ms_while_training": fig(busy),
+        "deadline_misses_idle": int(idle_miss),
+        "deadline_misses_while_training": int(busy_miss),
+        "update_calls_per_s": round(updates[0] / wall, 2),
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="how long to measure the running run")
@@ -174,7 +258,13 @@ def main() -> int:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="run config override KEY=VALUE")
     ap.add_argument("--device", default=None, help="learner device (cpu, cuda)")
+    ap.add_argument("--concurrency-only", action="store_true",
+                    help="only the in-process plan-while-training measurement (no processes)")
     a = ap.parse_args()
+    if a.concurrency_only:
+        print(json.dumps({"bench": "control_loop", "preset": a.preset, "overrides": a.sets,
+                          "loadavg_1min": os.getloadavg()[0], "concurrency": concurrency(a.preset, a.sets)}))
+        return 0
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-control-"))
     port = _free_port()
