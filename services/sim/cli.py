@@ -55,6 +55,9 @@ def run_cmd(
     as_json: bool = typer.Option(
         False, "--json", help="print the result as one JSON object on the last line"
     ),
+    trace: Path = typer.Option(
+        None, "--trace", help="write one CSV row per control step (truth, observation, action) to this file"
+    ),
 ) -> None:
     """Run a controller on the simulated rig and report how well it held the setpoint.
 
@@ -84,10 +87,29 @@ def run_cmd(
             _fail(str(e))
     if extra:
         _fail(f"unexpected argument(s): {' '.join(extra)}")
+    rows: list[str] = []
+    progress = None
+    if trace is not None:
+        rows.append(
+            "t_s,x_m,y_m,vx_mps,vy_mps,roll_rad,pitch_rad,yaw_rad,obs_x_m,obs_y_m,action_roll,action_pitch,error_m"
+        )
+
+        def progress(k, info, obs):
+            vals = [info["t_s"], *info["puck_xy_m"], *info["puck_vel_mps"], *info["plate_rpy_rad"]]
+            vals += [obs[0], obs[1], *info["action_applied"], info["error_m"]]
+            rows.append(",".join(f"{float(v):.6g}" for v in vals))
+
     try:
-        result = run_controller(cfg, controller, setpoint, start_xy, seconds, seed, fault=fault)
+        result = run_controller(
+            cfg, controller, setpoint, start_xy, seconds, seed, fault=fault, progress=progress
+        )
     except ValueError as e:
         _fail(str(e))
+    if trace is not None:
+        try:
+            trace.write_text("\n".join(rows) + "\n")
+        except OSError as e:
+            _fail(f"cannot write the trace to {trace}: {e.strerror}")
     if as_json:
         typer.echo(json.dumps(result))
         return

@@ -71,7 +71,7 @@ def run_controller(
     """Balance with ``controller`` for ``seconds``; returns the figures (metres, seconds).
 
     ``fault`` (a SoftStewartEnv fault name) is injected at ``fault_at_s``
-    (default: half way). ``progress(step, info)``, if given, sees every step.
+    (default: half way). ``progress(step, info, obs)``, if given, sees every step.
     """
     from services.sim.env import SoftStewartEnv
 
@@ -95,7 +95,7 @@ def run_controller(
         obs, _, _, _, info = env.step(action)
         errors[k] = info["error_m"]
         if progress is not None:
-            progress(k, info)
+            progress(k, info, obs)
     wall = time.perf_counter() - t0
     tail = errors[n // 3 :]
     return {

@@ -97,3 +97,15 @@ def test_the_installed_entry_point_runs():
     )
     assert proc.returncode == 0, proc.stderr
     assert "mean_error_m" in json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_trace_file_has_one_row_per_step(tmp_path):
+    out = tmp_path / "trace.csv"
+    code, text = _run("--seconds", "2", "--start", "corner", "--trace", str(out))
+    assert code == 0, text
+    lines = out.read_text().splitlines()
+    assert lines[0].startswith("t_s,x_m,y_m") and len(lines) == 1 + 20
+    first = [float(v) for v in lines[1].split(",")]
+    assert first[1] > 0.2  # the puck starts in the +x corner
+    code, text = _run("--seconds", "1", "--trace", str(tmp_path / "no" / "dir.csv"))
+    assert code == 2 and "cannot write the trace" in text
