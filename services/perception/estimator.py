@@ -146,14 +146,19 @@ class Estimator:
             self._last_rpy = tuple(float(a) for a in plate.rpy_rad)
 
         puck_valid = False
-        px = self.puck.detect(view, plate) if plate_valid else None
+        px = None
+        if plate_valid:
+
+            def on_plate(uv) -> bool:  # a circle whose ray misses the plate is not the puck
+                xy = ray_cast(uv, plate, self.cam, self.K)
+                return xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01)
+
+            px = self.puck.detect(view, plate, on_plate)
         self.last_puck_px = None if px is None else px.uv
         self.last_stage_ms = ((t_tags - t0) * 1e3, (time.perf_counter() - t_tags) * 1e3)  # tags, puck
         if px is not None:
-            xy = ray_cast(px.uv, plate, self.cam, self.K)
-            if xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01):
-                puck_valid = True
-                self._last_xy = xy
+            puck_valid = True
+            self._last_xy = ray_cast(px.uv, plate, self.cam, self.K)
         # a missed frame keeps the filter; a long loss restarts it (VelocityFilter.max_gap_s)
         vel = self.vel.update(capture_stamp_ns, self._last_xy) if puck_valid else self.vel.vel
 

@@ -14,6 +14,7 @@ frame relative to the plate centre, is the puck position.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -45,19 +46,23 @@ class PuckDetector:
 
     def expected_radius_px(self, plate: PlatePose | None) -> float | None:
         if plate is not None:
-            depth = float(
-                plate.centre_cam_m[2] + self.cam.puck_above_plate_m * plate.R_cam_plate[2, 2]
-            )  # rim's camera z
-            return self.puck_radius_m * self.K[0, 0] / max(depth, 1e-3)
+            rim_z = plate.centre_cam_m[2] + self.cam.puck_above_plate_m * plate.R_cam_plate[2, 2]  # camera z
+            return self.puck_radius_m * self.K[0, 0] / max(float(rim_z), 1e-3)
         return self._last_r
 
-    def detect(self, frame: RectifiedView | np.ndarray, plate: PlatePose | None) -> PuckPixel | None:
+    def detect(
+        self,
+        frame: RectifiedView | np.ndarray,
+        plate: PlatePose | None,
+        accept: Callable[[np.ndarray], bool] | None = None,
+    ) -> PuckPixel | None:
+        """The puck's rim centre, or None. ``accept(uv)`` vets candidates (e.g. "its ray hits the plate")."""
         if isinstance(frame, np.ndarray):
             frame = RectifiedView(frame, None)
+        ok = accept or (lambda uv: True)
         r_exp = self.expected_radius_px(plate)
-        if (
-            r_exp is None
-        ):  # no idea of the scale yet: the whole range from the camera down to 30 % of its height
+        if r_exp is None:
+            # no idea of the scale yet: anything from the base's distance up to 30 % of it
             r_lo = self.puck_radius_m * self.K[0, 0] / self.cam.height_above_base_m
             r_hi = r_lo / 0.3
         else:
@@ -65,15 +70,18 @@ class PuckDetector:
         hit = None
         if self._last_uv is not None:
             hit = self._search(frame, self._last_uv, self.perc.puck_search_px, r_lo, r_hi)
-        full = False
-        if hit is None:
-            full = True
+            if hit is not None and not ok(hit[0]):
+                hit = None
+        full = hit is None
+        if full:
             self.full_searches += 1
-            coarse = self._search_full(frame, r_lo, r_hi)
-            if coarse is not None:
+            for coarse in self._search_full(frame, r_lo, r_hi):
                 hit = self._search(frame, coarse, int(max(r_hi, 8) * 1.5), r_lo, r_hi)
+                if hit is not None and ok(hit[0]):
+                    break
+                hit = None
         if hit is None:
-            self._last_uv = None
+            self._last_uv = None  # lost: the next frame searches everywhere
             return None
         self._last_uv, self._last_r = hit[0], hit[1]
         return PuckPixel(hit[0], hit[1], full)
@@ -108,12 +116,10 @@ class PuckDetector:
         c = min(cands[:3], key=lambda c: np.hypot(c[0] + u0 - centre[0], c[1] + v0 - centre[1]))
         return np.array([c[0] + u0, c[1] + v0], float), float(c[2])
 
-    def _search_full(self, frame: RectifiedView, r_lo: float, r_hi: float):
+    def _search_full(self, frame: RectifiedView, r_lo: float, r_hi: float) -> list[np.ndarray]:
+        """Coarse candidate centres over the whole frame (half resolution), best first."""
         small = cv2.pyrDown(frame.full())
-        cands = self._hough(small, r_lo / 2, r_hi / 2)
-        if not cands:
-            return None
-        return np.array(cands[0][:2], float) * 2 + 0.5
+        return [np.array(c[:2], float) * 2 + 0.5 for c in self._hough(small, r_lo / 2, r_hi / 2)[:4]]
 
 
 def ray_cast(uv: np.ndarray, plate: PlatePose, cam: CameraConfig, K: np.ndarray):

@@ -209,3 +209,33 @@ def test_base_tag_is_remeasured_every_nth_frame_and_its_loss_still_counts(cfg, r
     ]
     assert states[0].plate_valid and not states[-1].plate_valid  # held briefly, then lost
     assert est.process(img, t + 100 * frame_ns).plate_valid  # found again at once
+
+
+def test_a_puck_like_circle_off_the_plate_is_not_taken_for_the_puck(cfg, renderer):
+    est = Estimator(cfg, camera_matrix(cfg))
+    rpy, xy = (2 * DEG, 1 * DEG, 0.0), (-0.05, 0.12)
+    img = renderer.render(rpy, xy)
+    r_px = int(cfg.geometry.puck_radius_m * cfg.camera.fx / 0.6)
+    for u, v in ((150, 620), (1180, 640)):  # coasters on the table, crisper than the real puck
+        cv2.circle(img, (u, v), r_px + 4, 20, -1, cv2.LINE_AA)
+        cv2.circle(img, (u, v), int(r_px * 0.76), 250, -1, cv2.LINE_AA)
+    s = est.process(img, 0)  # first frame: whole-frame search
+    assert s.puck_valid and np.hypot(s.puck_xy_m[0] - xy[0], s.puck_xy_m[1] - xy[1]) < 0.004
+    hidden = renderer.render(rpy, xy, puck_visible=False)
+    cv2.circle(hidden, (150, 620), r_px + 4, 20, -1, cv2.LINE_AA)
+    cv2.circle(hidden, (150, 620), int(r_px * 0.76), 250, -1, cv2.LINE_AA)
+    assert not est.process(hidden, 16_000_000).puck_valid  # only the decoy is left: no puck, not the decoy
+
+
+def test_puck_detector_passes_over_candidates_the_caller_rejects(cfg, renderer):
+    from services.perception.puck import PuckDetector
+
+    img = renderer.render((0.0, 0.0, 0.0), (0.1, 0.0))
+    r_px = int(cfg.geometry.puck_radius_m * cfg.camera.fx / 0.6)
+    cv2.circle(img, (150, 620), r_px + 4, 20, -1, cv2.LINE_AA)
+    cv2.circle(img, (150, 620), int(r_px * 0.76), 250, -1, cv2.LINE_AA)
+    det = PuckDetector(cfg.camera, cfg.perception, cfg.geometry.puck_radius_m, camera_matrix(cfg))
+    real = renderer.puck_pixel((0.0, 0.0, 0.0), (0.1, 0.0))
+    got = det.detect(img, None, accept=lambda uv: np.hypot(*(uv - real)) > 100)  # "the real one is not it"
+    assert got is not None and np.hypot(got.uv[0] - 150, got.uv[1] - 620) < 3
+    assert det.detect(img, None, accept=lambda uv: False) is None
