@@ -72,9 +72,17 @@ def test_unknown_run_ids_algorithms_and_contradictions_are_clear_errors(router, 
     assert st["state"] == "paused" and "service:learner" in st["paused_reasons"]
     p = cli("run", "resume", "--connect", router)
     assert p.returncode == 2 and "waiting for" in p.stderr
+    p = cli("eval", "--connect", router)
+    assert p.returncode == 2 and "only while training" in p.stderr
+    p = cli("fault", "melt", "--connect", router)
+    assert p.returncode == 2 and "unknown fault" in p.stderr
+    p = cli("fault", "buckle", "--connect", router, "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["fault"] == "buckle"
     p = cli("run", "stop", "--connect", router, "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["state"] == "stopped"
     assert json.loads((tmp_path / "r1" / "run.json").read_text())["status"] == "stopped"
+    events = [json.loads(x)["kind"] for x in (tmp_path / "r1" / "events.jsonl").read_text().splitlines()]
+    assert events[:2] == ["start", "setpoint"] and "fault" in events and events[-1] == "stop"
     p = cli("status", "--json", "--seconds", "0.5", "--connect", router)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
