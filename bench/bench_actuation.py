@@ -69,7 +69,7 @@ def main() -> int:
     ap.add_argument("--commands", type=int, default=300)
     ap.add_argument("--rate", type=float, default=15.0, help="command rate, Hz")
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+    args, _ = ap.parse_known_args()  # `just bench ARGS` passes every bench the same arguments
 
     writes: list[float] = []
     lock = threading.Lock()
@@ -135,6 +135,7 @@ def main() -> int:
             p99_ms=round(_pct(lat, 0.99), 3) if lat else None,
             max_ms=round(max(lat), 3) if lat else None,
             mean_ms=round(sum(lat) / len(lat), 3) if lat else None,
+            loadavg_1min=round(os.getloadavg()[0], 2),  # the latency is mostly scheduling on a busy host
             emulator_packets=emu.packets,
             emulator_bad_crc=emu.parser.bad_crc,
         )
