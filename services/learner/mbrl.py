@@ -6,7 +6,7 @@ Combines the learned model (``model.py``), the single-shot replay buffer
 
 * ``act(obs, explore, alpha)`` plans through a snapshot of the model's weights
   (``PlanNet``, rebuilt only after an update or a setpoint change), so a
-  trainer thread may call ``update()`` while a plan runs;
+  trainer thread may call ``update()`` (or ``save``) while a plan runs;
 * ``observe`` stores the transition (and fills the previous one's next action);
 * ``update`` runs ``updates_per_step`` Adam steps once the buffer holds a batch.
 
@@ -91,7 +91,10 @@ class ModelBasedAgent(Agent):
             self.planner: MPPI = MaxDiff(explore_dims=cfg.explore_dims, alpha=cfg.alpha, **common)
         else:
             self.planner = MPPI(**common)
+        # _lock guards the model's weights (update vs. snapshot); _act_lock the planner's state
+        # (act vs. checkpoint). Order: _act_lock before _lock.
         self._lock = threading.Lock()
+        self._act_lock = threading.Lock()
         self._model_version = 0
         self._plan_key: tuple | None = None
         self._plan: PlanNet | None = None
@@ -116,12 +119,13 @@ class ModelBasedAgent(Agent):
         o = as_obs(obs)
         if alpha is not None and not (np.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha must be finite and >= 0, got {alpha}")
-        t0 = time.perf_counter()
-        self._plan_net(o)
         a_eff = (self.cfg.alpha if alpha is None else float(alpha)) if (self.entropy and explore) else 0.0
-        u0 = self.planner.command(torch.as_tensor(o, dtype=torch.float32), alpha=a_eff)
-        a = u0.cpu().numpy().astype(np.float64)  # also waits for a CUDA plan to finish
-        self.last_plan_ms = (time.perf_counter() - t0) * 1e3
+        with self._act_lock:
+            t0 = time.perf_counter()
+            self._plan_net(o)
+            u0 = self.planner.command(torch.as_tensor(o, dtype=torch.float32), alpha=a_eff)
+            a = u0.cpu().numpy().astype(np.float64)  # also waits for a CUDA plan to finish
+            self.last_plan_ms = (time.perf_counter() - t0) * 1e3
         return a
 
     # -- learning -----------------------------------------------------------------------------
@@ -156,7 +160,7 @@ class ModelBasedAgent(Agent):
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        with self._lock:
+        with self._act_lock, self._lock:
             return {
                 "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
                 "opt": self.opt.state_dict(),
@@ -168,7 +172,7 @@ class ModelBasedAgent(Agent):
             }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        with self._lock:
+        with self._act_lock, self._lock:
             self.model.load_state_dict(state["model"])
             self.opt.load_state_dict(state["opt"])
             self.buffer.load_state_dict(state["buffer"])

@@ -131,3 +131,43 @@ def test_pd_baseline_from_factory():
     agent = make_agent(cfg_for("pd"))
     a = agent.act(START, explore=False)
     assert a.shape == (2,) and np.all(np.abs(a) <= 1.0)
+
+
+def test_planning_while_another_thread_trains_and_checkpoints(tmp_path):
+    import threading
+
+    agent = make_agent(cfg_for("maxdiff"))
+    obs = run(agent, START.copy(), 20, learn=False)
+    errors: list[BaseException] = []
+    stop = threading.Event()
+
+    def trainer():
+        try:
+            o = obs.copy()
+            for i in range(15):
+                a = np.zeros(2)
+                nxt, r = toy_step(o, a)
+                agent.observe(o, a, r, nxt)
+                agent.update()
+                if i % 5 == 0:
+                    agent.save(tmp_path / "live.pt")
+                o = nxt
+        except BaseException as e:  # noqa: BLE001 - reported to the main thread
+            errors.append(e)
+        finally:
+            stop.set()
+
+    th = threading.Thread(target=trainer)
+    th.start()
+    try:
+        n = 0
+        while not stop.is_set() or n < 3:
+            a = agent.act(obs)
+            assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1.0)
+            n += 1
+    finally:
+        th.join(timeout=60)
+    assert not th.is_alive() and not errors
+    fresh = make_agent(cfg_for("maxdiff"))
+    fresh.load(tmp_path / "live.pt")  # a checkpoint taken mid-planning loads
+    assert len(fresh.buffer) >= 21
