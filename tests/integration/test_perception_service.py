@@ -165,3 +165,35 @@ def test_bad_calibration_file_is_one_clear_line(tmp_path):
     (tmp_path / "rig.toml").write_text('[camera]\ncalibration_file = "missing.yaml"\n')
     out = cli("perception", "--config", str(tmp_path / "rig.toml"))
     assert out.returncode == 2 and "calibration file not found" in out.stderr, out.stderr
+
+
+def test_a_recorded_video_is_a_camera_source(router, procs, tmp_path):
+    """`--source opencv:PATH`: frames from a video file (as a recorded webcam), States out, clean exit at its end."""
+    import cv2
+
+    from services.sim.render import Renderer
+    from shared.bus import Subscriber, open_session
+    from shared.config import load_config
+
+    cfg = load_config()
+    r = Renderer(cfg, seed=2)
+    rpy, xy = (3 * DEG, -2 * DEG, 0.3 * DEG), (0.07, -0.04)
+    path = tmp_path / "rig.avi"
+    w = cv2.VideoWriter(
+        str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (cfg.camera.width, cfg.camera.height), isColor=False
+    )
+    for _ in range(45):  # 1.5 s of a still scene
+        w.write(r.render(rpy, xy))
+    w.release()
+    with open_session(connect=[router]) as session:
+        states = Subscriber(session, "state", "sim")
+        time.sleep(0.5)
+        perc = procs.start("perception", "--connect", router, "--source", f"opencv:{path}", name="perception")
+        assert perc.wait(60) == 0, perc.output()
+        time.sleep(0.3)
+        m = states.latest()
+    assert "end of the video file" in perc.output()
+    assert states.received >= 20, perc.output()
+    assert m is not None and m.valid
+    assert np.degrees(np.abs(np.array(m.plate_rpy_rad) - rpy)).max() < 0.5
+    assert np.hypot(m.puck_xy_m[0] - xy[0], m.puck_xy_m[1] - xy[1]) < 0.003
