@@ -198,6 +198,7 @@ class CameraConfig(_Section):
     height: PosInt = 720
     fps: PosFloat = 60.0
     exposure: float = -1.0  # opencv CAP_PROP_EXPOSURE; -1 leaves auto
+    fourcc: str = "MJPG"  # webcam pixel format (USB webcams reach 720p60 only compressed); "" = driver default
     fx: PosFloat = 900.0
     fy: PosFloat = 900.0
     cx: float = 640.0

@@ -118,6 +118,11 @@ class OpenCVCamera(Camera):
             what = f"no camera at index {target}" if is_index else "cannot open the video file"
             raise CameraError(f"camera source opencv:{target}: {what}")
         if is_index:
+            if cam.fourcc:
+                if len(cam.fourcc) != 4:
+                    cap.release()
+                    raise CameraError(f"camera.fourcc must be 4 characters (e.g. MJPG), got {cam.fourcc!r}")
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*cam.fourcc))
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, cam.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cam.height)
             cap.set(cv2.CAP_PROP_FPS, cam.fps)
@@ -137,7 +142,15 @@ class OpenCVCamera(Camera):
                 "(set camera.width/height to match the calibration)"
             )
         self._cap = cap
-        self._period_s = 0.0 if is_index else 1.0 / (cap.get(cv2.CAP_PROP_FPS) or cam.fps)
+        self.fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)  # what the driver or file says it delivers
+        if is_index and 0 < self.fps < cam.fps * 0.9:
+            import sys
+
+            print(
+                f"warning: camera opencv:{target} runs at {self.fps:.0f} fps, not the configured {cam.fps:.0f}",
+                file=sys.stderr,
+            )
+        self._period_s = 0.0 if is_index else 1.0 / (self.fps or cam.fps)
         self._seq = 0
         self._push(img)
         self._thread = threading.Thread(target=self._loop, name=f"opencv:{target}", daemon=True)
