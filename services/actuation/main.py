@@ -53,6 +53,7 @@ class Actuation:
             "faults": 0,
             "bus_errors": 0,
             "telemetry": 0,
+            "dropped": 0,
         }
         self.goal_ticks: tuple[int, ...] = ()
         self.torque_on = False
@@ -62,6 +63,7 @@ class Actuation:
         self._last_cmd_key: tuple | None = None
         self._last_cmd_t: float | None = None
         self._last_write_t = -1e9
+        self._hold_t = 0.0
         self._bus_failures = 0
         self.bus_lost = ""  # set when the bus keeps failing: the loop ends, the service exits non-zero
         self._alert_times: dict[str, float] = {}
@@ -90,6 +92,7 @@ class Actuation:
     def _check_dropped(self, now: float) -> None:
         subs = (self.sub_command, self.sub_state, self.sub_fault)
         dropped = sum(s.dropped for s in subs)
+        self.counters["dropped"] = dropped
         if dropped > self._dropped_seen:
             last = "; ".join(s.last_error for s in subs if s.last_error)
             if self.alert(
@@ -291,7 +294,7 @@ class Actuation:
         level = not np.any(self.chain.tilt_rad)
         if level and now - self._last_write_t < HOLD_REWRITE_S:
             return
-        dt = min(max(now - getattr(self, "_hold_t", now), 0.0), 0.05)
+        dt = min(max(now - self._hold_t, 0.0), 0.05)
         self._hold_t = now
         tilt = slew(self.chain.tilt_rad, np.zeros(2), self.act.tilt_rate_max_rad_s * max(dt, LOOP_PERIOD_S))
         self.chain.tilt_rad = tilt
