@@ -285,3 +285,37 @@ def test_losing_the_servo_bus_ends_actuation_with_an_error_not_a_traceback(rig):
         w.wait("alert", lambda a: a.source == "actuation" and "bus lost" in a.message, 2.0, since=t)
         is not None
     )
+
+
+def test_with_sim_clock_the_command_watchdog_counts_sim_seconds(router, procs, tmp_path):
+    """A sim at a quarter of real time: 0.2 s of sim time without commands is 0.8 s of wall time."""
+    from shared.bus import Publisher, open_session
+
+    link = tmp_path / "ttyDXL"
+    sim = procs.start(
+        "sim",
+        "serve",
+        "--no-camera",
+        "--real-time-factor",
+        "0.25",
+        "--servo-link",
+        str(link),
+        "--connect",
+        router,
+    )
+    deadline = time.monotonic() + 30
+    while not link.exists() and time.monotonic() < deadline and sim.alive():
+        time.sleep(0.05)
+    assert link.exists(), sim.output()
+    act = procs.start("actuation", "--port", str(link), "--connect", router, "--sim-clock", name="actuation")
+    with open_session(connect=[router]) as session:
+        w = Watch(session, ["telemetry", "alert"])
+        pub = Publisher(session, "command", "sim")
+        assert w.wait("telemetry", lambda m: m.torque_on, timeout_s=30) is not None, act.output()
+        t_last = _publish(pub, (0.3, 0.0), 1.5, rate_hz=20)
+        held = w.wait("alert", lambda a: "holding level" in a.message, timeout_s=5, since=t_last)
+        assert held is not None, act.output()
+        waited = held[0] - t_last
+        assert 0.5 < waited < 2.5, waited  # ~0.8 s: the wall-clock watchdog would have fired at 0.2 s
+        for s in w.subs.values():
+            s.close()
