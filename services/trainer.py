@@ -5,7 +5,9 @@ the very start, then only the setpoint moves (Algorithm 1's curriculum for the
 arbitrary task), a scheduled fault may be injected mid-run, and at the end the
 evaluation protocol runs with learning off (no ``observe``/``update``,
 ``explore=False``, no entropy bonus). The puck is put down by hand only where
-the evaluation protocol says so (``env.release``).
+the evaluation protocol says so (``env.release``), each time on a level plate:
+a zero command for ``task.eval_level_s`` first, as the paper starts its
+evaluations "with no initial tilt".
 
 A run directory holds::
 
