@@ -209,6 +209,21 @@ def test_garbage_and_out_of_range_commands_are_survived_and_clamped(rig):
     assert w.latest("telemetry").torque_on
     said = [a for _, a in w.items("alert") if a.source == "actuation" and "undecodable" in a.message]
     assert said, "actuation did not report the dropped payloads"
+    # a buckle fault through the bus: +240° (2731 ticks) on the neutrals of servos 1, 3, 5; clear undoes it
+    before = w.latest("telemetry").goal_ticks
+    t = time.monotonic()
+    rig["pubs"]["fault"].put(schemas.Fault(kind="buckle"))
+    _publish(rig["pubs"]["command"], (5.0, -9.0), 0.5)
+    tel = w.wait("telemetry", lambda m: abs(m.goal_ticks[0] - before[0]) > 2000, timeout_s=3, since=t)
+    assert tel is not None
+    moved = [
+        i + 1 for i, (a, b) in enumerate(zip(tel[1].goal_ticks, before, strict=True)) if abs(a - b) > 2000
+    ]
+    assert moved == [1, 3, 5]
+    t = time.monotonic()
+    rig["pubs"]["fault"].put(schemas.Fault(kind="clear"))
+    _publish(rig["pubs"]["command"], (5.0, -9.0), 0.5)
+    assert w.wait("telemetry", lambda m: m.goal_ticks == before, timeout_s=3, since=t) is not None
 
 
 def test_missing_serial_port_is_a_one_line_error(tmp_path):
