@@ -164,7 +164,6 @@ class Rig:
         self._in_tension = np.zeros(6, bool)
         self.q = np.zeros(3)  # roll, pitch (achieved), heave (m from the neutral height)
         self.qd = np.zeros(3)
-        self.q[:] = self.offset3  # at rest: level command, the plate sits at its offset
         self._modal_key = None
         self._times_cache: dict[int, np.ndarray] = {}
         self._decay_cache: dict[int, np.ndarray] = {}
@@ -174,10 +173,15 @@ class Rig:
         self.puck = PuckModel(p.puck, self.h)
         self._update_rest_coef()
         self._rest_len = self._rest_lengths(self.pos_ticks)
-        self._weights = np.ones(6)
+        self._weights = hsa.strut_weights(
+            sc, self.wear, self.buckled, self.broken_stiffness, self._in_tension, self._torque
+        )
         self._loads_fresh = True
         self._skip_cos = 1.0 / math.sqrt(1.0 + p.puck.mu_static**2)  # cos(tilt) of the dead zone's edge
         self.trace = RigTrace()
+        # start at rest in the static equilibrium of the neutral servos (sag and wear included)
+        M, *_, sag = self._modal(self._weights)
+        self.q = M @ (self._rest_len - self.L0 - sag) + self.offset3
 
     # ----- parameters -------------------------------------------------------------------------
 

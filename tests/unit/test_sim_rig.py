@@ -239,3 +239,15 @@ def test_any_step_length_is_accumulated_into_whole_substeps(cfg):
     assert np.all(np.diff(rig.trace.t_s) > 0)
     with pytest.raises(ValueError, match="dt_s"):
         rig.step(float("nan"))
+
+
+def test_an_untouched_rig_starts_and_stays_at_rest(cfg):
+    for wear in (0.0, 1.0):
+        rig = _rig(replace(cfg, **{"sim.strut.wear": wear}))
+        rig.place_puck((0.02, -0.01))
+        before = rig.truth()
+        rig.step(2.0)
+        after = rig.truth()
+        assert np.allclose(after.plate_rpy_rad, before.plate_rpy_rad, atol=1e-12)
+        assert after.plate_z_m == pytest.approx(before.plate_z_m, abs=1e-12)
+        assert after.puck_xy_m.tolist() == [0.02, -0.01]  # the level offset is inside the dead zone
