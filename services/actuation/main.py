@@ -9,6 +9,7 @@ signal, exception — for every servo, each tried even if another fails.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -18,7 +19,13 @@ import numpy as np
 
 from services.actuation.chain import CommandChain
 from services.actuation.safety import Decision, Mode, Safety, hw_error_summary, slew
-from services.actuation.servo_bus import MODE_EXTENDED_POSITION, ServoBus, ServoBusError, ServoReadings
+from services.actuation.servo_bus import (
+    MODE_EXTENDED_POSITION,
+    ServoBus,
+    ServoBusError,
+    ServoReadings,
+    usb_latency_timer_ms,
+)
 from shared import schemas
 from shared.config import Config
 
@@ -111,6 +118,15 @@ class Actuation:
 
     def start(self) -> None:
         """Ping, extended position mode, level goals, torque on. Raises ServoBusError."""
+        port = getattr(self.bus, "port_name", "")
+        latency = usb_latency_timer_ms(port) if port else None
+        if latency is not None and latency > 1:
+            self.alert(
+                "warning",
+                f"{port}: USB latency timer is {latency} ms, adding that to every servo reply; set it to 1 ms "
+                f"(echo 1 | sudo tee /sys/bus/usb-serial/devices/{os.path.basename(os.path.realpath(port))}/latency_timer)",
+                self.clock(),
+            )
         models = self.bus.ping_all()
         log.info("servos %s answer (models %s)", list(models), sorted(set(models.values())))
         readings = self.bus.read()

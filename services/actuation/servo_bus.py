@@ -126,6 +126,20 @@ def _io(method):
     return wrapper
 
 
+def usb_latency_timer_ms(port: str, sysfs: str = "/sys/bus/usb-serial/devices") -> int | None:
+    """The FTDI latency timer of a USB serial port (the U2D2's), or None if it has none.
+
+    It defaults to 16 ms, which puts 16 ms into every status reply; the lab host
+    should set it to 1 (``echo 1 | sudo tee .../ttyUSB0/latency_timer``).
+    """
+    name = os.path.basename(os.path.realpath(port))
+    try:
+        with open(os.path.join(sysfs, name, "latency_timer")) as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return None
+
+
 def _port_handler(port: str, min_timeout_ms: float, poll_s: float):
     """The SDK's PortHandler, made to wait instead of spin and to allow a slower reply.
 

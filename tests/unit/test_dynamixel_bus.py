@@ -95,3 +95,15 @@ def test_missing_servo_is_named(tmp_path):
                 bus.read()
         finally:
             bus.close()
+
+
+def test_usb_latency_timer_is_found_for_a_usb_port_and_none_for_a_pty(tmp_path):
+    from services.actuation.servo_bus import usb_latency_timer_ms
+
+    (tmp_path / "sys" / "ttyUSB0").mkdir(parents=True)
+    (tmp_path / "sys" / "ttyUSB0" / "latency_timer").write_text("16\n")
+    (tmp_path / "dev").mkdir()
+    (tmp_path / "dev" / "ttyUSB0").write_text("")
+    (tmp_path / "u2d2").symlink_to(tmp_path / "dev" / "ttyUSB0")  # a udev-style by-id link
+    assert usb_latency_timer_ms(str(tmp_path / "u2d2"), sysfs=str(tmp_path / "sys")) == 16
+    assert usb_latency_timer_ms("/dev/pts/0", sysfs=str(tmp_path / "sys")) is None
