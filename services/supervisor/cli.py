@@ -219,7 +219,8 @@ def register(app: typer.Typer) -> None:
                     run = rep.get("run")
                 except BusError:
                     pass
-        out = {}
+        # the session opened, so the router answered
+        out = {"router": {"alive": True, "topic": None, "rate_hz": None, "last_error": "", "endpoint": connect}}
         for name in sorted(set(SERVICE_TOPICS) | alive):
             topic = SERVICE_TOPICS.get(name)
             out[name] = {
@@ -232,7 +233,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(json.dumps(out))
             return
         for name, e in out.items():
-            rate = f"{e['rate_hz']:7.1f} Hz on {e['topic']}" if e["topic"] else ""
+            rate = f"{e['rate_hz']:7.1f} Hz on {e['topic']}" if e["topic"] else f"at {', '.join(connect)}"
             typer.echo(f"{name:11s} {'alive' if e['alive'] else 'DOWN ':5s} {rate}  {e['last_error']}")
         if run:
             typer.echo(f"run {run['run_id']}: {run['state']} at step {run['step']}")
