@@ -211,6 +211,7 @@ class CameraConfig(_Section):
     base_tag_size_m: PosFloat = 0.06
     # Where the tags sit. The top tag is on a tab beyond the plate's +x corner, outside the walls,
     # so the puck never hides it; the base tag is beside the plate where the top plate cannot cover it.
+    # keep the top tag well off the optical axis: seen head-on, a small tag's tilt is ambiguous (degrees of error)
     top_tag_xy_m: tuple[float, float] = (0.285, 0.0)  # tag centre in the plate frame (from the plate centre)
     top_tag_above_plate_m: float = 0.0  # tag surface above the plate surface (mount thickness)
     base_tag_xy_m: tuple[float, float] = (-0.40, 0.0)  # tag centre in the base frame

@@ -105,10 +105,11 @@ class Renderer:
         cam, s = self.cfg.camera, self.side_m
         tx, ty = cam.top_tag_xy_m
         tag_half = cam.top_tag_size_m * 10 / 8 / 2  # with the quiet zone
-        # tab from inside the corner out past the tag
+        # a tab carrying the tag, from inside the +x corner out past the tag (for a tag placed beyond
+        # that corner; a tag placed on the plate sits on the hexagon, the tab then hidden under it)
         tab_x0, tab_x1 = min(s * 0.85, tx - tag_half - 0.01), tx + tag_half + 0.012
         tab_hy = tag_half + 0.012
-        x0, x1 = min(-s, tx - tag_half) - 0.01, max(s, tab_x1) + 0.01
+        x0, x1 = min(-s, tab_x0) - 0.01, max(s, tab_x1) + 0.01
         y1 = max(s * math.sqrt(3) / 2, abs(ty) + tab_hy) + 0.01
         y0 = -y1
         self._tex_origin = (x0, y1)  # texture pixel (0, 0) is plate (x0, y1): texture "up" is plate +y
@@ -120,7 +121,9 @@ class Renderer:
             return np.stack([(xy[..., 0] - x0) * k, (y1 - xy[..., 1]) * k], axis=-1)
 
         hexv = hexagon_vertices(s)
-        tab = np.array([[tab_x0, -tab_hy], [tab_x1, -tab_hy], [tab_x1, tab_hy], [tab_x0, tab_hy]])
+        tab = np.array(
+            [[tab_x0, ty - tab_hy], [tab_x1, ty - tab_hy], [tab_x1, ty + tab_hy], [tab_x0, ty + tab_hy]]
+        )
         self._outline_m = [hexv, tab]  # plate-frame polygons that make the top plate's silhouette
 
         tex = np.zeros((th, tw), np.float32)
@@ -264,9 +267,10 @@ class Renderer:
             roi = img[v0:v1, u0:u1]
             warped = cv2.warpPerspective(self.top_tex, T @ Hm, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR)
             mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
-            cv2.fillPoly(
-                mask, [np.round((p - (u0, v0)) * 16).astype(np.int32) for p in polys], 255, cv2.LINE_8, 4
-            )
+            for poly in polys:  # one call each: overlapping polygons in one fillPoly call cancel out
+                cv2.fillConvexPoly(
+                    mask, np.round((poly - (u0, v0)) * 16).astype(np.int32), 255, cv2.LINE_8, 4
+                )
             cv2.copyTo(warped, mask, roi)
         if puck_visible:
             self._draw_puck(img, R, c, puck_xy_m)

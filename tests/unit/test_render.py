@@ -110,3 +110,15 @@ def test_tag_image_has_quiet_zone_and_rejects_bad_ids():
     assert (t[:4] == 255).all() and (t[4:8, 4:36] == 0).all()  # white pad, then the black border
     with pytest.raises(ValueError, match="0..586"):
         tag_image(600, 4)
+
+
+@pytest.mark.parametrize("tag_xy", [(0.27, 0.06), (0.05, -0.05)])
+def test_top_tag_can_sit_elsewhere_and_is_drawn_there(cfg, detector, tag_xy):
+    moved = replace(cfg, **{"camera.top_tag_xy_m": tag_xy})
+    r = Renderer(moved)
+    rpy = (3 * DEG, -2 * DEG, 0.0)
+    img = r.render(rpy, (-0.1, 0.1))
+    dets = {d.tag_id: d for d in detector.detect(img)}
+    R, c = r.plate_pose(rpy)
+    want = r.project(c + R @ np.array([tag_xy[0], tag_xy[1], 0.0]))
+    assert cfg.camera.top_tag_id in dets and np.hypot(*(dets[cfg.camera.top_tag_id].center - want)) < 1.0
