@@ -1,0 +1,68 @@
+"""Watchdogs over real processes: rig services that vanish pause the run; when they return it resumes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import pytest
+
+from tests.procs import REPO, Proc
+
+pytestmark = [pytest.mark.timeout(120)]
+
+
+class Module(Proc):
+    """A Proc running ``python -m <module>`` (a test helper) instead of the CLI; same stop() and logs."""
+
+    def __init__(self, module, *args, name):
+        self.args = [sys.executable, "-m", module, *args]
+        self.name = name
+        self.log = tempfile.NamedTemporaryFile(prefix=f"softstewart-{name}-", suffix=".log", delete=False)
+        self.p = subprocess.Popen(self.args, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, start_new_session=True,
+                                  env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, procs, tmp_path):
+    from shared.bus import open_session, request
+    from shared.topics import query_key
+
+    procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
+    procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
+    rig = Module("tests.fake_rig", "--connect", router, name="fake_rig")
+    procs.items.append(rig)
+    with open_session(connect=[router]) as s:
+        def status():
+            return request(s, query_key("sim"), {"op": "status"}, timeout_s=3.0)
+
+        def wait(pred, timeout_s, what):
+            deadline = time.monotonic() + timeout_s
+            st = {}
+            while time.monotonic() < deadline:
+                try:
+                    st = status()
+                except Exception:
+                    st = {}
+                if st and pred(st):
+                    return st
+                time.sleep(0.1)
+            raise AssertionError(f"timed out waiting for {what}: {st}\n{procs.dump()}")
+
+        wait(lambda st: st["state"] == "idle", 30, "the supervisor")
+        rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "w"}, timeout_s=5.0)
+        assert rep["ok"], rep
+        wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
+        rig.signal(9)
+        rig.wait(10)
+        st = wait(lambda st: st["state"] == "paused", 5, "the pause")
+        assert {"service:sim", "service:perception", "service:actuation"} <= set(st["paused_reasons"])
+        step = st["step"]
+        time.sleep(1.0)
+        assert status()["step"] == step
+        rig2 = Module("tests.fake_rig", "--connect", router, name="fake_rig2")
+        procs.items.append(rig2)
+        wait(lambda st: st["state"] == "train" and st["step"] > step + 5, 30, "the resumed run")
