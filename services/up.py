@@ -153,8 +153,10 @@ def plan_services(o: dict[str, str], link: Path) -> list[Service]:
     if o["camera"]:
         perc += ["--source", o["camera"]]
     out.append(Service("perception", perc))
-    out.append(Service("actuation", ["actuation", "--port", o["port"] if hw else str(link), "--preset", o["preset"],
-                                     *c, *rig]))
+    act = ["actuation", "--port", o["port"] if hw else str(link), "--preset", o["preset"], *c, *rig]
+    if not hw:
+        act.append("--sim-clock")  # the learner follows the sim clock; so must the command watchdog
+    out.append(Service("actuation", act))
     learner = ["learner", *c, *rig, *runs_set]
     if o["device"]:
         learner += ["--device", o["device"]]
