@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import os
+import random
 import time
 
 import pytest
@@ -112,7 +112,12 @@ def test_bad_crc_addressed_to_a_servo_gets_a_crc_error_and_broadcast_gets_silenc
     bc[-1] ^= 1
     assert emu.receive(bytes(bc)) == b""
     assert emu.torque_on() == (False,) * 6
-    assert emu.receive(os.urandom(2000)) is not None  # random noise never raises
+    noise = bytes(random.Random(7).randrange(256) for _ in range(5000))
+    replies = dx.PacketParser().feed(emu.receive(noise + dx.build_packet(1, dx.INST_PING)), 0.0)
+    assert [(p.dxl_id, p.params[0]) for p in replies][-1] == (
+        1,
+        0,
+    )  # noise never raises; the ping after it works
 
 
 def test_sync_write_and_sync_read_cover_all_six_in_order():
