@@ -1,6 +1,6 @@
 """Perception benchmark on one core: renderer cost, pipeline rate and latency, accuracy against the truth.
 
-    .venv/bin/python bench/bench_perception.py [--frames 600] [--noise 2.0] [--cpu 0]
+    .venv/bin/python bench/bench_perception.py [--frames 600] [--noise 2.0] [--cpu 0] [--bus 5]
 
 Renders a plausible run at 1280×720 (tilts wandering within ±8°, the puck
 rolling and bouncing off the walls, a few frames where it is hidden so the
@@ -10,6 +10,12 @@ the sim's 60 Hz budget is ~8 ms), pipeline latency per frame (frame in → State
 out, p50/p99/max), the rate that latency allows, the cost of a whole-frame
 search, and the errors against the rendered truth. OpenCV runs one thread,
 pupil-apriltags ``nthreads`` = 1, and the process is pinned to one CPU.
+
+``--bus S`` adds the distributed figure: a router and `softstewart perception`
+as processes, this process publishing rendered 1280×720 frames at 60 Hz for S
+seconds (on all allowed CPUs, not pinned); reported are the states per second
+and the end-to-end latency (frame published → its State received, through the
+router both ways).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise, grey levels (camera.noise_std)")
     p.add_argument("--cpu", type=int, default=-1, help="pin to this CPU (-1: the first one allowed)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bus", type=float, default=0.0, help="also run the service over a router for S seconds")
     a = p.parse_args(argv)
 
     allowed = sorted(os.sched_getaffinity(0))
@@ -59,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     render_ms, proc_ms, full_ms, tags_ms, puck_ms = [], [], [], [], []
     tilt_err, yaw_err, puck_err, vel_err = [], [], [], []
     n_plate = n_puck = n_visible = 0
+    frames_for_bus: list = []
     for i in range(a.frames):
         rpy = rpy + rng.normal(0, 0.3 * DEG, 3)
         rpy[:2] = np.clip(rpy[:2], -8 * DEG, 8 * DEG)
@@ -68,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             if abs(xy[k]) > 0.16:
                 v[k] = -v[k]
         hidden = i % 200 in range(100, 104)  # a hand over the puck now and then
+        if i < 120:
+            frames_for_bus.append((rpy.copy(), xy.copy()))
         t0 = time.perf_counter()
         img = r.render(rpy, xy, puck_visible=not hidden)
         t1 = time.perf_counter()
@@ -132,8 +142,96 @@ def main(argv: list[str] | None = None) -> int:
         },
         "vel_err_mps": {"mean": round(float(np.mean(vel_err)), 4), "p95": q(vel_err, 95)},
     }
+    if a.bus > 0:
+        images = [r.render(*f) for f in frames_for_bus]
+        os.sched_setaffinity(0, allowed)  # the processes of a distributed run get the machine's cores
+        out["bus"] = bus_bench(a.bus, images, cfg)
     print(json.dumps(out))
     return 0
+
+
+def bus_bench(seconds: float, images: list, cfg) -> dict:
+    """Router + perception processes; frames published from here at the camera rate; latency to the State."""
+    import signal
+    import subprocess
+    import threading
+
+    import numpy as np
+
+    from shared.bus import Publisher, Subscriber, open_session
+    from shared.schemas import Frame
+    from tests.procs import REPO, free_port, wait_port
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    cli = [sys.executable, "-m", "services.cli"]
+    procs = []
+    lat_ms, lock = [], threading.Lock()
+    try:
+        procs.append(subprocess.Popen([*cli, "router", "--listen", ep], cwd=REPO, stderr=subprocess.DEVNULL))
+        if not wait_port(port, 15):
+            return {"error": "router did not start"}
+        procs.append(
+            subprocess.Popen(
+                [*cli, "perception", "--connect", ep, "--source", "zenoh"],
+                cwd=REPO,
+                stderr=subprocess.DEVNULL,
+            )
+        )
+
+        def on_state(m):
+            with lock:
+                lat_ms.append((time.time_ns() - m.capture_stamp_ns) / 1e6)
+
+        with open_session(connect=[ep]) as session:
+            sub = Subscriber(session, "state", "sim", on_msg=on_state)
+            pub = Publisher(session, "frame", "sim")
+            data = [im.tobytes() for im in images]
+            order = list(range(len(data))) + list(range(len(data) - 2, 0, -1))
+            period = 1.0 / cfg.camera.fps
+            t_next, k, t_measure, n_measure = time.monotonic(), 0, None, 0
+            t_end = time.monotonic() + 20 + seconds
+            while time.monotonic() < t_end:
+                if t_measure is None and sub.received >= 30:  # warmed up: start counting
+                    t_measure, n_measure = time.monotonic(), sub.received
+                    with lock:
+                        lat_ms.clear()
+                    t_end = t_measure + seconds
+                d = data[order[k % len(order)]]
+                pub.put(
+                    Frame(
+                        capture_stamp_ns=time.time_ns(),
+                        width=cfg.camera.width,
+                        height=cfg.camera.height,
+                        data=d,
+                    )
+                )
+                k += 1
+                t_next += period
+                time.sleep(max(0.0, t_next - time.monotonic()))
+            if t_measure is None:
+                return {"error": "no states from the perception service"}
+            rate = (sub.received - n_measure) / (time.monotonic() - t_measure)
+            pub.close()
+        with lock:
+            lat = np.array(lat_ms)
+        return {
+            "seconds": seconds,
+            "frames_hz": cfg.camera.fps,
+            "states_per_s": round(rate, 1),
+            "e2e_latency_ms": {
+                "p50": round(float(np.percentile(lat, 50)), 2),
+                "p99": round(float(np.percentile(lat, 99)), 2),
+            },
+        }
+    finally:
+        for pr in reversed(procs):
+            pr.send_signal(signal.SIGTERM)
+            try:
+                pr.wait(5)
+            except subprocess.TimeoutExpired:
+                pr.kill()
+                pr.wait(5)
 
 
 if __name__ == "__main__":
