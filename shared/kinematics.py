@@ -65,12 +65,16 @@ class StewartGeometry:
         if np.any(horiz >= L0):
             raise ValueError("geometry: nominal strut length shorter than the horizontal attachment offset")
         self.height_m = float(np.mean(np.sqrt(L0**2 - horiz**2)))
+        self._B_minus_h = self.B - np.array([[0.0], [0.0], [self.height_m]])
 
     def ik(self, roll: float, pitch: float, yaw: float = 0.0, xyz: tuple[float, float, float] | None = None) -> np.ndarray:
         """Strut lengths (6,) for a plate pose; translation defaults to the neutral height."""
-        T = np.array([0.0, 0.0, self.height_m]) if xyz is None else np.asarray(xyz, float)
-        legs = rotation(roll, pitch, yaw) @ self.P - self.B + T[:, None]
-        return np.linalg.norm(legs, axis=0)
+        if xyz is None:
+            legs = rotation(roll, pitch, yaw) @ self.P
+            legs -= self._B_minus_h
+        else:
+            legs = rotation(roll, pitch, yaw) @ self.P - self.B + np.asarray(xyz, float)[:, None]
+        return np.sqrt(np.einsum("ij,ij->j", legs, legs))
 
     def fk(
         self,

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from shared.config import ActuationConfig, GeometryConfig
-from shared.kinematics import StewartGeometry, lengths_to_ticks
+from shared.kinematics import RAD_PER_TICK, StewartGeometry
 
 LEVEL = (0.0, 0.0)
 
@@ -29,6 +29,11 @@ class CommandChain:
         self.servos = act.servos
         self.geometry = StewartGeometry(geo, np.array([s.nominal_len_m for s in act.servos]))
         self.offset_rad = np.zeros(6)  # neutral offsets (buckling: +240° on three servos)
+        # per-servo constants of the hot path (lengths_to_ticks without rebuilding arrays per call)
+        self._nominal_m = np.array([s.nominal_len_m for s in act.servos])
+        self._ticks_per_m = np.array([s.direction / s.ext_rate_m_per_rad / RAD_PER_TICK for s in act.servos])
+        self._neutral = np.array([s.neutral_ticks for s in act.servos], dtype=np.int64)
+        self._update_limits()
         self.prev_action = np.zeros(2)
         self.tilt_rad = np.zeros(2)  # last commanded (roll, pitch) after limits
         self.clipped = 0
@@ -44,48 +49,54 @@ class CommandChain:
         a = np.asarray(action, dtype=float).reshape(-1)
         if a.shape != (2,):
             raise ValueError(f"action must have 2 components [roll, pitch], got shape {np.shape(action)}")
-        bad = ~np.isfinite(a)
-        out = np.clip(np.where(bad, 0.0, a), -1.0, 1.0)
-        if bad.any() or np.any(out != a):
+        x, y = float(a[0]), float(a[1])
+        # scalar math: this runs every control step in the sim's inner loop
+        cx = min(1.0, max(-1.0, x)) if math.isfinite(x) else 0.0
+        cy = min(1.0, max(-1.0, y)) if math.isfinite(y) else 0.0
+        if cx != x or cy != y:
             self.clipped += 1
-        return out
+        return np.array((cx, cy))
 
     def smooth(self, action: np.ndarray) -> np.ndarray:
         """Weighted average with the previous command (Table II's action smoothing)."""
         w = self.smoothing
-        out = w * self.prev_action + (1.0 - w) * action
+        px, py = self.prev_action
+        out = np.array((w * px + (1.0 - w) * float(action[0]), w * py + (1.0 - w) * float(action[1])))
         self.prev_action = out
         return out
 
     def action_to_tilt(self, action, dt_s: float | None = None) -> np.ndarray:
         """Sanitise, smooth, scale to ±tilt_max and slew-limit (if ``dt_s`` given): (roll, pitch) rad."""
-        a = self.smooth(self.sanitize(action))
-        target = a * self.cfg.tilt_max_rad
+        ax, ay = self.smooth(self.sanitize(action))
+        lim = self.cfg.tilt_max_rad
+        tx, ty = ax * lim, ay * lim
         if dt_s is not None and dt_s > 0:
             step = self.cfg.tilt_rate_max_rad_s * dt_s
-            delta = target - self.tilt_rad
-            if np.any(np.abs(delta) > step):
+            rx, ry = self.tilt_rad
+            dx, dy = tx - rx, ty - ry
+            if abs(dx) > step or abs(dy) > step:
                 self.rate_limited += 1
-                delta = np.clip(delta, -step, step)
-            target = self.tilt_rad + delta
-        self.tilt_rad = target
-        return target.copy()
+                dx, dy = min(step, max(-step, dx)), min(step, max(-step, dy))
+            tx, ty = rx + dx, ry + dy
+        self.tilt_rad = np.array((tx, ty))
+        return self.tilt_rad.copy()
 
     def tilt_to_ticks(self, roll_rad: float, pitch_rad: float) -> np.ndarray:
         """Goal ticks (6,) for a plate tilt, with neutral offsets and the tick limit applied."""
         lim = self.cfg.tilt_max_rad
-        roll_rad = float(np.clip(roll_rad, -lim, lim))
-        pitch_rad = float(np.clip(pitch_rad, -lim, lim))
+        roll_rad = min(lim, max(-lim, float(roll_rad)))
+        pitch_rad = min(lim, max(-lim, float(pitch_rad)))
         lengths = self.geometry.ik(roll_rad, pitch_rad)
-        ticks = lengths_to_ticks(lengths, self.servos)
-        ticks = ticks + np.rint(self.offset_rad * 4096 / (2 * math.pi)).astype(np.int64)
-        neutral = np.array([s.neutral_ticks for s in self.servos]) + np.rint(
-            self.offset_rad * 4096 / (2 * math.pi)
-        ).astype(np.int64)
-        lo, hi = neutral - self.cfg.tick_limit, neutral + self.cfg.tick_limit
-        if np.any(ticks < lo) or np.any(ticks > hi):
+        ticks = self._neutral_eff + np.rint((lengths - self._nominal_m) * self._ticks_per_m).astype(np.int64)
+        if (ticks < self._lo).any() or (ticks > self._hi).any():
             self.tick_limited += 1
-        return np.clip(ticks, lo, hi)
+            return np.clip(ticks, self._lo, self._hi)
+        return ticks
+
+    def _update_limits(self) -> None:
+        self._neutral_eff = self._neutral + np.rint(self.offset_rad / RAD_PER_TICK).astype(np.int64)
+        self._lo = self._neutral_eff - self.cfg.tick_limit
+        self._hi = self._neutral_eff + self.cfg.tick_limit
 
     def level_ticks(self) -> np.ndarray:
         return self.tilt_to_ticks(0.0, 0.0)
@@ -107,6 +118,8 @@ class CommandChain:
             if sid not in ids:
                 raise ValueError(f"no servo with id {sid}; servos are {ids}")
             self.offset_rad[ids.index(sid)] = off * self.servos[ids.index(sid)].direction
+        self._update_limits()
 
     def clear_offsets(self) -> None:
         self.offset_rad[:] = 0.0
+        self._update_limits()
