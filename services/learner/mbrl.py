@@ -98,6 +98,7 @@ class ModelBasedAgent(Agent):
         self._model_version = 0
         self._plan_key: tuple | None = None
         self._plan: PlanNet | None = None
+        self._base: PlanNet = PlanNet.base(self.model)
         self.updates_done = 0  # gradient steps
         self.steps_observed = 0
         self.last_plan_ms = 0.0
@@ -109,11 +110,20 @@ class ModelBasedAgent(Agent):
 
     def _plan_net(self, obs: np.ndarray) -> None:
         sp = (float(obs[7]), float(obs[8]))
-        key = (self._model_version, sp)
+        with self._lock:
+            base, version = self._base, self._model_version
+        key = (version, sp)
         if key != self._plan_key:
-            with self._lock:
-                self._plan = PlanNet.from_model(self.model, torch.tensor(sp), self.device)
+            self._plan = base.with_setpoint(torch.tensor(sp), self.device)
             self._plan_key = key
+
+    def _refresh_base(self) -> None:
+        # the costly part of the snapshot (bias folding and its check), built in the thread
+        # that changed the weights, so the control thread only folds in its setpoint
+        base = PlanNet.base(self.model)
+        with self._lock:
+            self._base = base
+            self._model_version += 1
 
     def act(self, obs: np.ndarray, *, explore: bool = True, alpha: float | None = None) -> np.ndarray:
         o = as_obs(obs)
@@ -153,8 +163,7 @@ class ModelBasedAgent(Agent):
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v
             self.updates_done += 1
-        with self._lock:
-            self._model_version += 1
+        self._refresh_base()
         n = self.cfg.updates_per_step
         return {k: v / n for k, v in sums.items()}
 
@@ -179,5 +188,6 @@ class ModelBasedAgent(Agent):
             self.planner.load_state_dict(state["planner"])
             self.updates_done = state["updates_done"]
             self.steps_observed = state["steps_observed"]
-            self._model_version = state["model_version"] + 1
+            self._model_version = state["model_version"]
             self._plan_key = None
+        self._refresh_base()

@@ -133,16 +133,25 @@ def measure(
 
 
 def _breakdown(agent, obs: np.ndarray, iters: int) -> dict[str, float]:
-    """Median ms of the plan's parts: weight snapshot, noise, rollout (the GEMMs), the rest."""
+    """Median ms of the plan's parts: noise, rollout (the GEMMs), the rest (softmax, update, copies);
+    and of the weight snapshot, whose costly base is built by ``update`` (training thread)."""
     from services.learner.model import PlanNet
 
     p = agent.planner
     x0 = torch.as_tensor(obs, dtype=torch.float32)
     dims = p.bonus_dims({"alpha": agent.cfg.alpha})
-    parts: dict[str, list[float]] = {"weights_snapshot": [], "noise": [], "rollout": [], "total_plan": []}
+    parts: dict[str, list[float]] = {
+        "snapshot_base_in_update": [],
+        "snapshot_setpoint": [],
+        "noise": [],
+        "rollout": [],
+        "total_plan": [],
+    }
     for _ in range(iters):
+        tb = time.perf_counter()
+        base = PlanNet.base(agent.model)
         t0 = time.perf_counter()
-        PlanNet.from_model(agent.model, x0[7:9], agent.device)
+        base.with_setpoint(x0[7:9], agent.device)
         t1 = time.perf_counter()
         eta = p.sample_noise()
         t2 = time.perf_counter()
@@ -151,13 +160,20 @@ def _breakdown(agent, obs: np.ndarray, iters: int) -> dict[str, float]:
         t3 = time.perf_counter()
         agent.act(obs)
         t4 = time.perf_counter()
-        parts["weights_snapshot"].append((t1 - t0) * 1e3)
+        parts["snapshot_base_in_update"].append((t0 - tb) * 1e3)
+        parts["snapshot_setpoint"].append((t1 - t0) * 1e3)
         parts["noise"].append((t2 - t1) * 1e3)
         parts["rollout"].append((t3 - t2) * 1e3)
         parts["total_plan"].append((t4 - t3) * 1e3)
     med = {k: float(np.median(v)) for k, v in parts.items()}
     med["weights_softmax_update_rest"] = med["total_plan"] - med["noise"] - med["rollout"]
     return {k: round(v, 3) for k, v in med.items()}
+
+
+def _uses_shift(lcfg: LearnerConfig) -> bool:
+    from services.learner.model import DynamicsModel, PlanNet
+
+    return PlanNet.base(DynamicsModel(lcfg.model_hidden)).shift
 
 
 def profile_ops(lcfg: LearnerConfig, iters: int = 3, top: int = 8) -> list[dict[str, Any]]:
@@ -273,6 +289,7 @@ def run(
     }
     out["cpu"] = measure(lcfg, iters=iters, breakdown=True)
     out["cpu"]["torch_threads"] = torch.get_num_threads()
+    out["cpu"]["bias_free_layout"] = _uses_shift(lcfg)
     if profile:
         out["cpu"]["top_ops"] = profile_ops(lcfg)
     if cuda and torch.cuda.is_available():
