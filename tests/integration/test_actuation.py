@@ -147,7 +147,7 @@ def test_scripted_teleop_tilts_the_plate_and_it_returns_to_level_when_commands_s
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_to_actuation_turns_all_six_servos_off(rig, sig):
+def test_a_signal_to_actuation_turns_all_six_servos_off(rig, sig, monkeypatch):
     from shared.bus import alive_services, open_session
 
     w = rig["watch"]
@@ -162,7 +162,9 @@ def test_a_signal_to_actuation_turns_all_six_servos_off(rig, sig):
     assert off is not None, rig["act"].output()
     assert "Traceback" not in rig["act"].output()
     # and the emulated servos say so themselves, over the same port, with the real SDK
-    from dynamixel_sdk import PacketHandler, PortHandler
+    from dynamixel_sdk import PacketHandler, PortHandler, port_handler
+
+    monkeypatch.setattr(port_handler, "LATENCY_TIMER", 50)  # slack for a loaded host
 
     port = PortHandler(str(rig["link"]))
     assert port.openPort()

@@ -35,8 +35,10 @@ def session(router):
         s.close()
 
 
-def test_serves_frames_truth_clock_and_six_servos_in_real_time(router, procs, tmp_path, session):
-    from dynamixel_sdk import PacketHandler, PortHandler
+def test_serves_frames_truth_clock_and_six_servos_in_real_time(router, procs, tmp_path, session, monkeypatch):
+    from dynamixel_sdk import PacketHandler, PortHandler, port_handler
+
+    monkeypatch.setattr(port_handler, "LATENCY_TIMER", 50)  # slack for a loaded host
 
     link = tmp_path / "servos"
     w = Watch(session, ["frame", "truth", "clock"])

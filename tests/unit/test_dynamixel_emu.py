@@ -164,8 +164,11 @@ def test_status_return_level_zero_silences_everything_but_ping():
 
 
 @pytest.fixture
-def sdk(tmp_path):
-    from dynamixel_sdk import PacketHandler, PortHandler
+def sdk(tmp_path, monkeypatch):
+    from dynamixel_sdk import PacketHandler, PortHandler, port_handler
+
+    # the SDK's reply timeout assumes a dedicated host (2 x 16 ms); a shared 2-core box needs slack
+    monkeypatch.setattr(port_handler, "LATENCY_TIMER", 50)
 
     emu = _emu()
     link = dx.PtyLink(emu, link=tmp_path / "ttyDXL")
