@@ -37,6 +37,12 @@ def register(app: typer.Typer) -> None:
         report_s: float = typer.Option(
             5.0, "--report-s", help="print rate, timing and drop counts this often"
         ),
+        snapshot_dir: Optional[Path] = typer.Option(
+            None, "--snapshot-dir", help="write annotated frames here (the newest 20 are kept)"
+        ),
+        snapshot_every: int = typer.Option(
+            60, "--snapshot-every", help="with --snapshot-dir: every N-th frame"
+        ),
     ):
         """Estimate puck and plate state from camera frames and publish it on `state`."""
         import threading
@@ -78,7 +84,15 @@ def register(app: typer.Typer) -> None:
         with session:
             if camera is None:
                 camera = open_camera(src, cfg.camera, session=session, rig=rig_name)
-            svc = PerceptionService(cfg, camera, intr, session, rig_name)
+            svc = PerceptionService(
+                cfg,
+                camera,
+                intr,
+                session,
+                rig_name,
+                snapshot_dir=snapshot_dir,
+                snapshot_every=max(snapshot_every, 0),
+            )
             typer.echo(
                 f"perception: source {src}, intrinsics from {intr.source}, publishing {topic('state').key(rig_name)}",
                 err=True,

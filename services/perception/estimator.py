@@ -175,3 +175,36 @@ class Estimator:
             puck_valid=puck_valid,
             plate_valid=plate_valid,
         )
+
+
+def draw_overlay(gray: np.ndarray, est: Estimator, state: State) -> np.ndarray:
+    """The frame as perception saw it, for bring-up on a rig: tags, puck rim, the state in text (BGR).
+
+    Pixels are drawn in the rectified (undistorted) image, where the estimator works.
+    """
+    img = cv2.cvtColor(est.rectifier.view(gray).full(), cv2.COLOR_GRAY2BGR)
+    for tag_id, (pose, _) in est._held.items():
+        pts = np.round(pose.corners_px).astype(np.int32)
+        cv2.polylines(img, [pts], True, (0, 200, 0) if state.plate_valid else (0, 0, 255), 2)
+        cv2.putText(
+            img,
+            str(tag_id),
+            tuple(int(x) for x in pts.mean(axis=0)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.8,
+            (0, 200, 255),
+            2,
+        )
+    if est.last_puck_px is not None and est.puck._last_r:
+        u, v = (int(round(x)) for x in est.last_puck_px)
+        cv2.circle(img, (u, v), int(round(est.puck._last_r)), (255, 128, 0), 2)
+        cv2.drawMarker(img, (u, v), (255, 128, 0), cv2.MARKER_CROSS, 12, 2)
+    r, p, y = (math.degrees(a) for a in state.plate_rpy_rad)
+    lines = [
+        f"plate {'ok' if state.plate_valid else 'INVALID'}  roll {r:+.2f}  pitch {p:+.2f}  yaw {y:+.2f} deg",
+        f"puck {'ok' if state.puck_valid else 'INVALID'}  x {state.puck_xy_m[0] * 1e3:+.1f}  y {state.puck_xy_m[1] * 1e3:+.1f} mm"
+        f"  v {state.puck_vel_mps[0]:+.2f} {state.puck_vel_mps[1]:+.2f} m/s",
+    ]
+    for i, text in enumerate(lines):
+        cv2.putText(img, text, (12, 30 + 30 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 255, 255), 2)
+    return img

@@ -3,7 +3,9 @@
 Thin wiring only: open the source, build the pipeline from config, and loop on
 the service's own thread, always taking the newest frame (older ones are
 skipped, never queued). Declares liveliness ``perception`` and reports its
-rate, drops and timing on stderr every few seconds.
+rate, drops and timing on stderr every few seconds. Optionally writes every
+n-th frame, annotated with what was detected, to a snapshot directory (for
+bringing up a real rig: is the puck found, are both tags seen?).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -19,9 +22,20 @@ from services.perception.camera import Camera
 from services.perception.estimator import Estimator
 from shared.config import Config
 
+SNAPSHOTS_KEPT = 20  # annotated frames kept in the snapshot directory (the newest)
+
 
 class PerceptionService:
-    def __init__(self, cfg: Config, camera: Camera, intr: Intrinsics, session, rig: str):
+    def __init__(
+        self,
+        cfg: Config,
+        camera: Camera,
+        intr: Intrinsics,
+        session,
+        rig: str,
+        snapshot_dir: Path | None = None,
+        snapshot_every: int = 0,
+    ):
         from shared.bus import Publisher, declare_alive
 
         self.cfg = cfg
@@ -30,15 +44,50 @@ class PerceptionService:
         self.pub = Publisher(session, "state", rig)
         self.token = declare_alive(session, rig, "perception")
         self.published = 0
+        self.snapshot_dir = snapshot_dir
+        self.snapshot_every = snapshot_every if snapshot_dir is not None else 0
+        self._snap_q = None
+        self._snap_thread: threading.Thread | None = None
+        if self.snapshot_every:
+            snapshot_dir.mkdir(parents=True, exist_ok=True)
 
     def step(self, timeout_s: float = 0.5) -> bool:
         """Process the newest frame if one comes within ``timeout_s``; False if none came."""
         f = self.camera.read(timeout_s)
         if f is None:
             return False
-        self.pub.put(self.estimator.process(f.image, f.capture_stamp_ns))
+        state = self.pub.put(self.estimator.process(f.image, f.capture_stamp_ns))
         self.published += 1
+        if self.snapshot_every and self.published % self.snapshot_every == 1 % self.snapshot_every:
+            self._snapshot(f.image, state)
         return True
+
+    def _snapshot(self, image: np.ndarray, state) -> None:
+        """Annotate now (it needs this frame's detections); encode and write on a helper thread."""
+        from services.perception.estimator import draw_overlay
+
+        if self._snap_q is None:
+            import queue
+
+            self._snap_q = queue.Queue(maxsize=2)
+            self._snap_thread = threading.Thread(target=self._write_snapshots, name="snapshots", daemon=True)
+            self._snap_thread.start()
+        try:
+            self._snap_q.put_nowait((state.seq, draw_overlay(image, self.estimator, state)))
+        except Exception:  # queue.Full: the disk is slower than asked; skip this one
+            pass
+
+    def _write_snapshots(self) -> None:
+        import cv2
+
+        while True:
+            item = self._snap_q.get()
+            if item is None:
+                return
+            seq, img = item
+            cv2.imwrite(str(self.snapshot_dir / f"perception-{seq:08d}.png"), img)
+            for old in sorted(self.snapshot_dir.glob("perception-*.png"))[:-SNAPSHOTS_KEPT]:
+                old.unlink(missing_ok=True)
 
     def report(self, dt_s: float, n: int) -> str:
         st = self.estimator.stats
@@ -65,6 +114,12 @@ class PerceptionService:
                 break
 
     def close(self) -> None:
+        if self._snap_thread is not None:
+            try:
+                self._snap_q.put(None, timeout=1.0)
+            except Exception:
+                pass
+            self._snap_thread.join(timeout=2.0)
         for f in (self.pub.close, self.token.undeclare, self.camera.close, self.estimator.close):
             try:
                 f()

@@ -186,14 +186,37 @@ def test_a_recorded_video_is_a_camera_source(router, procs, tmp_path):
         w.write(r.render(rpy, xy))
     w.release()
     with open_session(connect=[router]) as session:
-        states = Subscriber(session, "state", "sim")
+        got: list = []
+        states = Subscriber(session, "state", "sim", on_msg=got.append)
         time.sleep(0.5)
-        perc = procs.start("perception", "--connect", router, "--source", f"opencv:{path}", name="perception")
+        snaps = tmp_path / "snaps"
+        perc = procs.start(
+            "perception",
+            *(
+                "--connect",
+                router,
+                "--source",
+                f"opencv:{path}",
+                "--snapshot-dir",
+                str(snaps),
+                "--snapshot-every",
+                "3",
+            ),
+            name="perception",
+        )
         assert perc.wait(60) == 0, perc.output()
         time.sleep(0.3)
-        m = states.latest()
     assert "end of the video file" in perc.output()
     assert states.received >= 20, perc.output()
-    assert m is not None and m.valid
-    assert np.degrees(np.abs(np.array(m.plate_rpy_rad) - rpy)).max() < 0.5
-    assert np.hypot(m.puck_xy_m[0] - xy[0], m.puck_xy_m[1] - xy[1]) < 0.003
+    assert all(m.valid for m in got)
+    # MJPG compression adds to the error: still within the tolerances on average
+    assert np.mean([np.degrees(np.abs(np.array(m.plate_rpy_rad) - rpy)) for m in got], axis=0).max() < 0.5
+    assert np.mean([np.hypot(m.puck_xy_m[0] - xy[0], m.puck_xy_m[1] - xy[1]) for m in got]) < 0.003
+    # annotated snapshots for bring-up: only the newest are kept, each shows the found tags and puck
+    shots = sorted(snaps.glob("perception-*.png"))
+    assert 3 <= len(shots) <= 20
+    shot = cv2.imread(str(shots[-1]))
+    assert shot.shape == (cfg.camera.height, cfg.camera.width, 3)
+    u, v = (int(x) for x in r.puck_pixel(rpy, xy))
+    ring = shot[v - 45 : v + 45, u - 45 : u + 45].astype(int)
+    assert ((ring[..., 0] - ring[..., 2]) > 150).any()  # the puck's blue circle is drawn around it
