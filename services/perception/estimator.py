@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from services.perception.calibration import Rectifier
-from services.perception.puck import PuckDetector, ray_cast
+from services.perception.puck import PuckDetector, PuckPixel, ray_cast
 from services.perception.tags import PlatePose, TagPose, TagTracker, plate_pose
 from shared.config import Config
 from shared.schemas import State
@@ -101,7 +101,8 @@ class Estimator:
         self._last_xy = (0.0, 0.0)
         self._last_rpy = (0.0, 0.0, 0.0)
         self.last_plate: PlatePose | None = None
-        self.last_puck_px: np.ndarray | None = None
+        self.last_tags: dict[int, TagPose] = {}  # poses used for the last frame (seen, or held)
+        self.last_puck: PuckPixel | None = None
         self.last_stage_ms = (0.0, 0.0)  # (tags + plate pose, puck) of the last frame
         self.stats = Stats()
 
@@ -139,6 +140,7 @@ class Estimator:
         t_tags = time.perf_counter()
         top = self._pose(found, self.cam.top_tag_id, capture_stamp_ns)
         base = self._pose(found, self.cam.base_tag_id, capture_stamp_ns)
+        self.last_tags = {i: p for i, p in ((self.cam.top_tag_id, top), (base_id, base)) if p is not None}
         plate = plate_pose(top, base, self.cam) if top is not None and base is not None else None
         self.last_plate = plate
         plate_valid = plate is not None
@@ -154,7 +156,7 @@ class Estimator:
                 return xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01)
 
             px = self.puck.detect(view, plate, on_plate)
-        self.last_puck_px = None if px is None else px.uv
+        self.last_puck = px
         self.last_stage_ms = ((t_tags - t0) * 1e3, (time.perf_counter() - t_tags) * 1e3)  # tags, puck
         if px is not None:
             puck_valid = True
@@ -183,7 +185,7 @@ def draw_overlay(gray: np.ndarray, est: Estimator, state: State) -> np.ndarray:
     Pixels are drawn in the rectified (undistorted) image, where the estimator works.
     """
     img = cv2.cvtColor(est.rectifier.view(gray).full(), cv2.COLOR_GRAY2BGR)
-    for tag_id, (pose, _) in est._held.items():
+    for tag_id, pose in est.last_tags.items():
         pts = np.round(pose.corners_px).astype(np.int32)
         cv2.polylines(img, [pts], True, (0, 200, 0) if state.plate_valid else (0, 0, 255), 2)
         cv2.putText(
@@ -195,9 +197,9 @@ def draw_overlay(gray: np.ndarray, est: Estimator, state: State) -> np.ndarray:
             (0, 200, 255),
             2,
         )
-    if est.last_puck_px is not None and est.puck._last_r:
-        u, v = (int(round(x)) for x in est.last_puck_px)
-        cv2.circle(img, (u, v), int(round(est.puck._last_r)), (255, 128, 0), 2)
+    if est.last_puck is not None:
+        u, v = (int(round(x)) for x in est.last_puck.uv)
+        cv2.circle(img, (u, v), int(round(est.last_puck.radius_px)), (255, 128, 0), 2)
         cv2.drawMarker(img, (u, v), (255, 128, 0), cv2.MARKER_CROSS, 12, 2)
     r, p, y = (math.degrees(a) for a in state.plate_rpy_rad)
     lines = [
