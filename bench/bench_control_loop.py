@@ -15,8 +15,9 @@ the CPU preset) and measures for ``--seconds``:
   the frame behind its state (sim clock, mapped to wall time with the sim's
   Clock messages), and is matched to the first goal write after it arrives;
 * the parts: capture → state (perception), capture → command publish;
-* with ``--concurrency-only``: plan latency with and without a training
-  thread running ``update()`` back to back, in one process, no bus.
+* with ``--concurrency-only``: plan latency idle, with a training thread
+  doing one ``update()`` per period (as the service does) and with one doing
+  them back to back, in one process, no bus.
 
     .venv/bin/python bench/bench_control_loop.py [--seconds 30] [--algo mppi] [--preset cpu] [--set k=v ...]
 
@@ -173,8 +174,8 @@ def concurrency(preset: str, sets: list[str], plans: int = 60) -> dict:
     """Plan latency of the learner's design in one process, without the bus: idle vs. while training.
 
     The control thread plans at the task rate while a training thread runs
-    ``update()`` back to back (the worst case; the service does at most one per
-    transition), exactly as the learner service splits them.
+    ``update()`` once per period (what the service does: at most one per
+    transition), then back to back (the worst case).
     """
     import tomllib
 
@@ -218,21 +219,29 @@ def concurrency(preset: str, sets: list[str], plans: int = 60) -> dict:
 
     agent.act(obs)  # first plan pays for allocation
     idle, idle_miss = plan_run(plans)
-    stop = threading.Event()
-    updates = [0]
 
-    def train():
-        while not stop.is_set():
-            agent.update()
-            updates[0] += 1
+    def with_training(paced: bool):
+        stop = threading.Event()
+        updates = [0]
 
-    th = threading.Thread(target=train, daemon=True)
-    t0 = time.perf_counter()
-    th.start()
-    busy, busy_miss = plan_run(plans)
-    stop.set()
-    th.join(30)
-    wall = time.perf_counter() - t0
+        def train():
+            while not stop.is_set():
+                t0 = time.perf_counter()
+                agent.update()
+                updates[0] += 1
+                if paced:  # the service: at most one update() per transition, i.e. per period
+                    stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+
+        th = threading.Thread(target=train, daemon=True)
+        t0 = time.perf_counter()
+        th.start()
+        ms, miss = plan_run(plans)
+        stop.set()
+        th.join(30)
+        return ms, miss, updates[0] / (time.perf_counter() - t0)
+
+    paced, paced_miss, paced_rate = with_training(True)
+    flat, flat_miss, flat_rate = with_training(False)
 
     def fig(a):
         return {"p50": round(pct(a, 50), 2), "p99": round(pct(a, 99), 2), "max": round(max(a), 2)}
@@ -244,10 +253,14 @@ def concurrency(preset: str, sets: list[str], plans: int = 60) -> dict:
         "torch_threads": torch.get_num_threads(),
         "period_ms": round(period * 1e3, 1),
         "plan_ms_idle": fig(idle),
-        "plan_ms_while_training": fig(busy),
+        "plan_ms_while_training": fig(paced),
+        "plan_ms_while_training_flat_out": fig(flat),
         "deadline_misses_idle": int(idle_miss),
-        "deadline_misses_while_training": int(busy_miss),
-        "update_calls_per_s": round(updates[0] / wall, 2),
+        "deadline_misses_while_training": int(paced_miss),
+        "deadline_misses_while_training_flat_out": int(flat_miss),
+        "update_calls_per_s": round(paced_rate, 2),
+        "update_calls_per_s_flat_out": round(flat_rate, 2),
+        "plans_per_phase": plans,
     }
 
 
