@@ -30,6 +30,21 @@ def test_options_are_checked():
             parse_args(bad)
 
 
+def test_the_lab_rig_runs_the_same_services_without_the_sim(tmp_path):
+    from services.up import plan_services
+
+    _, o = parse_args(["hw=1", "port=/dev/ttyUSB0", "camera=opencv:0"])
+    svcs = {s.name: s.args for s in plan_services(o, tmp_path / "link")}
+    assert list(svcs) == ["router", "perception", "actuation", "learner", "supervisor"]
+    assert svcs["actuation"][:3] == ["actuation", "--port", "/dev/ttyUSB0"] and "--sim-clock" not in svcs["actuation"]
+    assert svcs["perception"][-2:] == ["--source", "opencv:0"]
+    assert "--lab" in svcs["supervisor"] and any("watched" in a and "sim" not in a for a in svcs["supervisor"])
+    _, o = parse_args([])
+    svcs = {s.name: s.args for s in plan_services(o, tmp_path / "link")}
+    assert svcs["sim"][:4] == ["sim", "serve", "--servo-link", str(tmp_path / "link")]
+    assert svcs["actuation"][2] == str(tmp_path / "link") and "--sim-clock" in svcs["actuation"]
+
+
 def _gone(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -28,7 +29,7 @@ class Module(Proc):
 
 
 def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, procs, tmp_path):
-    from shared.bus import open_session, request
+    from shared.bus import Subscriber, open_session, request
     from shared.topics import query_key
 
     procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
@@ -53,7 +54,7 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
             raise AssertionError(f"timed out waiting for {what}: {st}\n{procs.dump()}")
 
         wait(lambda st: st["state"] == "idle", 30, "the supervisor")
-        rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "w"}, timeout_s=5.0)
+        rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "w", "eval_steps": 3}, timeout_s=5.0)
         assert rep["ok"], rep
         wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
         rig.signal(9)
@@ -66,3 +67,22 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
         rig2 = Module("tests.fake_rig", "--connect", router, name="fake_rig2")
         procs.items.append(rig2)
         wait(lambda st: st["state"] == "train" and st["step"] > step + 5, 30, "the resumed run")
+
+        # an evaluation on request: the learner acts without exploring, then training goes on
+        stats = Subscriber(s, "learner_stats", "sim")
+        rep = request(s, query_key("sim"), {"op": "eval"}, timeout_s=5.0)
+        assert rep["ok"] and rep["state"] == "eval", rep
+        t_eval = time.monotonic()
+        st = wait(lambda st: st["state"] == "train" and st["evals_done"] == 1, 60, "the evaluation to end")
+        assert st["train_step"] < st["step"]  # evaluation steps are steps, not training steps
+        modes = set()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and "train" not in modes:
+            m = stats.wait_next(2.0)
+            if m is not None:
+                modes.add(m.mode)
+        stats.close()
+        assert "train" in modes
+        ev = json.loads((tmp_path / "w" / "eval.json").read_text())
+        assert ev["n_segments"] == 6 and ev["protocol"] == "corners"
+        assert time.monotonic() - t_eval < 60
