@@ -231,6 +231,7 @@ class LearnerService:
         self._rephase = False
         self._ckpt_request = False
         self._stopped_saved = False
+        self._retry_open_at = 0.0
         self._mode = "hold"
         self._schedule_step = 0
 
@@ -439,11 +440,17 @@ class LearnerService:
                 if not self._stopped_saved:
                     self._ckpt_request = True  # the run is over: its final checkpoint
                     self._stopped_saved = True
-            if sched.phase in ("train", "eval", "paused") and sched.run_id and sched.run_id != self.run_id:
+            if (
+                sched.phase in ("train", "eval", "paused")
+                and sched.run_id
+                and sched.run_id != self.run_id
+                and time.monotonic() >= self._retry_open_at
+            ):
                 try:
                     self._open_run(sched.run_id)
-                except LearnerError as e:
-                    self._fail_once(str(e))
+                except (LearnerError, ValueError, OSError) as e:  # bad config, no CUDA, unreadable checkpoint
+                    self._fail_once(f"run {sched.run_id}: {e}")
+                    self._retry_open_at = time.monotonic() + 5.0  # not every period
                     return
         state = self.sub_state.latest(max_age_s=lsc.state_max_age_s)
         d = decide(state, self.sub_setpoint.latest(), sched, last_state_seq=self._last_state_seq, run_id=self.run_id)
