@@ -433,3 +433,42 @@ def test_failing_set_up_leaves_no_run_directory(tmp_path):
     with pytest.raises(ValueError, match="not on the plate"):
         t.run()
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
+    """Same seed, real sim and NN-MPPI learning from step 16: stopping at step 40 and resuming changes nothing."""
+    _need_sim()
+    cfg = replace(
+        load_config("center"),
+        **{
+            "learner.algo": "mppi",
+            "task.train_steps": 60,
+            "learner.samples": 16,
+            "learner.horizon": 6,
+            "learner.batch_size": 16,
+            "learner.learning_starts": 16,
+        },
+    )
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    Trainer(cfg, whole, eval_steps=5, progress=None).run()
+
+    t = Trainer(cfg, split, eval_steps=5, progress=None)
+
+    class StopAt40:
+        @property
+        def set(self):
+            return t.step >= 40
+
+    t._start_fresh()
+    with pytest.raises(Interrupted):
+        t.train(StopAt40())
+    Trainer(cfg, split, resume=True, eval_steps=5, progress=None).run()
+
+    def lines(run):
+        recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if k != "plan_ms"} for r in recs]
+
+    assert lines(split) == lines(whole)
+    ev_w, ev_s = (json.loads((r / "eval.json").read_text()) for r in (whole, split))
+    assert ev_s["mean_error_m"] == ev_w["mean_error_m"]
