@@ -133,24 +133,7 @@ class PlanNet:
     def __init__(self, tensors: dict[str, torch.Tensor], n_hidden_layers: int):
         self.t = tensors
         self.n_hidden_layers = n_hidden_layers
-        #: biases moved into activation shifts (see ``_shift_biases``): no bias copy per GEMM
-        self.shift = False
         self.sp_cols: dict[str, torch.Tensor] = {}
-
-    def step(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One step on a batch, out of place: (Q without its output bias [B], Δs [B, 7])."""
-        t = self.t
-        hd = hv = torch.cat([x[:, :PRED_DIMS], u] + ([torch.ones_like(u[:, :1])] if self.shift else []), 1)
-        for i in range(self.n_hidden_layers):
-            if self.shift:
-                wd, wv = (t["ad0"], t["av0"]) if i == 0 else (t[f"wd{i}"], t[f"wv{i}"])
-                hd = torch.maximum(hd @ wd, t[f"cd{i}"])
-                hv = torch.maximum(hv @ wv, t[f"cv{i}"])
-            else:
-                hd = torch.relu(hd @ t[f"wd{i}"] + t[f"bd{i}"])
-                hv = torch.relu(hv @ t[f"wv{i}"] + t[f"bv{i}"])
-        d = hd @ t["wd_out"].t() + (0.0 if self.shift else t["bd_out"])
-        return hv @ t["wv_out"], d
 
     @classmethod
     def from_model(
@@ -158,18 +141,14 @@ class PlanNet:
         model: DynamicsModel,
         setpoint: torch.Tensor,
         device: torch.device | str = "cpu",
-        shift: bool = True,
     ) -> PlanNet:
         """The snapshot for one setpoint (``base(model).with_setpoint(setpoint, device)``)."""
-        return cls.base(model, shift).with_setpoint(setpoint, device)
+        return cls.base(model).with_setpoint(setpoint, device)
 
     @classmethod
     @torch.no_grad()
-    def base(cls, model: DynamicsModel, shift: bool = True) -> PlanNet:
-        """The setpoint-independent snapshot, on the CPU (the costly part: build it once per update).
-
-        ``shift`` uses the bias-free layout when it reproduces the model (checked on a probe batch).
-        """
+    def base(cls, model: DynamicsModel) -> PlanNet:
+        """The setpoint-independent snapshot, on the CPU (built once per update, in the training thread)."""
         inv = 1.0 / model.s_std
         dyn = [m for m in model.dyn if isinstance(m, nn.Linear)]
         val = [m for m in model.val if isinstance(m, nn.Linear)]
@@ -196,17 +175,6 @@ class PlanNet:
         n = len(dyn) - 1
         t = {k: v.detach().to("cpu", torch.float32) for k, v in t.items()}
         net = cls(t, n)
-        if shift:
-            shifted = _shift_biases(t, n)
-            if shifted is not None:
-                cand = cls({**t, **{k: v.float() for k, v in shifted.items()}}, n)
-                cand.shift = True
-                g = torch.Generator().manual_seed(0)
-                s_mean, s_std = model.s_mean.cpu(), model.s_std.cpu()
-                probe = s_mean + s_std * torch.randn(64, OBS_DIM, generator=g)
-                probe_u = torch.rand(64, ACT_DIM, generator=g) * 2 - 1
-                if _same_step(net, cand, probe, probe_u):
-                    net = cand
         net.sp_cols = {k: v.detach().to("cpu", torch.float32) for k, v in sp_cols.items()}
         return net
 
@@ -218,13 +186,7 @@ class PlanNet:
         for name in ("d", "v"):
             extra = sp @ self.sp_cols[name]
             t[f"b{name}0"] = self.t[f"b{name}0"] + extra
-            if self.shift:
-                a0 = self.t[f"a{name}0"].clone()
-                a0[-1] += extra
-                t[f"a{name}0"] = a0
-        net = PlanNet({k: v.to(device) for k, v in t.items()}, self.n_hidden_layers)
-        net.shift = self.shift
-        return net
+        return PlanNet({k: v.to(device) for k, v in t.items()}, self.n_hidden_layers)
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -239,52 +201,6 @@ class PlanNet:
         if with_dynamics:
             f += 2 * dims[-1] * PRED_DIMS
         return f
-
-
-def _shift_biases(t: dict[str, torch.Tensor], n: int) -> dict[str, torch.Tensor] | None:
-    """Move each hidden layer's bias into the previous activation: relu(z)·W + b = (relu(z) + c)·W
-    with c·W = b, and relu(z) + c = max(z + c, c). Solved backwards from the output, so every GEMM
-    runs without a bias (no broadcast copy into its output) and each ReLU becomes one max with a
-    row vector; the first layer's bias rides on a ones column of the input. None if a solve fails.
-    """
-    out: dict[str, torch.Tensor] = {}
-    try:
-        for name in ("d", "v"):
-            c_next = None
-            for i in reversed(range(n)):
-                if i == n - 1:
-                    w_next = t["wd_out"].t() if name == "d" else None
-                    target = t["bd_out"] if name == "d" else None  # the value's output bias is added per plan
-                else:
-                    w_next, target = t[f"w{name}{i + 1}"], t[f"b{name}{i + 1}"] + c_next
-                if w_next is None:
-                    c = torch.zeros(t[f"b{name}{i}"].shape[0], dtype=torch.float64)
-                else:
-                    w, tg = w_next.double(), target.double()
-                    if w.shape[0] == w.shape[1]:  # c·W = target
-                        c = torch.linalg.solve(w.t(), tg)
-                    elif w.shape[0] > w.shape[1]:  # more unknowns than equations: minimum-norm c
-                        c = w @ torch.linalg.solve(w.t() @ w, tg)
-                    else:
-                        return None
-                out[f"c{name}{i}"] = c
-                c_next = c
-            out[f"a{name}0"] = torch.cat(
-                [t[f"w{name}0"].double(), (t[f"b{name}0"].double() + c_next)[None]], 0
-            )
-    except RuntimeError:
-        return None
-    if not all(torch.isfinite(v).all() for v in out.values()):
-        return None
-    return out
-
-
-def _same_step(a: PlanNet, b: PlanNet, x: torch.Tensor, u: torch.Tensor, rtol: float = 1e-4) -> bool:
-    qa, da = a.step(x, u)
-    qb, db = b.step(x, u)
-    ok_q = (qa - qb).abs().max() <= rtol * (qa.abs().max() + 1e-6)
-    ok_d = (da - db).abs().max() <= rtol * (da.abs().max() + 1e-9)
-    return bool(ok_q and ok_d)
 
 
 class RolloutEngine:
@@ -322,8 +238,7 @@ class RolloutEngine:
         b = self._bufs.get(worker)
         if b is None or b["x"].shape[0] != rows or b["hidden"] != hidden:
             dev = self.device
-            # the last column stays 1: the first layer's bias row in the shifted layout
-            b = {"hidden": hidden, "x": torch.ones(rows, PRED_DIMS + ACT_DIM + 1, device=dev)}
+            b = {"hidden": hidden, "x": torch.empty(rows, PRED_DIMS + ACT_DIM, device=dev)}
             for name in ("d", "v"):
                 for i, h in enumerate(hidden):
                     b[f"{name}{i}"] = torch.empty(rows, h, device=dev)
@@ -381,36 +296,26 @@ class RolloutEngine:
         t = net.t
         n = c1 - c0
         horizon = u_t.shape[0]
-        x = buf["x"][:n] if net.shift else buf["x"][:n, : PRED_DIMS + ACT_DIM]
+        x = buf["x"][:n]
         s = x[:, :PRED_DIMS]
         s.copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
         d, q = buf["d"][:n], buf["q"][:n]
         sc = score[c0:c1]
         n_layers = net.n_hidden_layers
         w_dout_t = t["wd_out"].t()
-        shift = net.shift
         for step in range(horizon):
-            x[:, PRED_DIMS : PRED_DIMS + ACT_DIM].copy_(u_t[step, c0:c1])
+            x[:, PRED_DIMS:].copy_(u_t[step, c0:c1])
             hd = hv = x
             for i in range(n_layers):
                 od, ov = buf[f"d{i}"][:n], buf[f"v{i}"][:n]
-                if shift:
-                    torch.mm(hd, t["ad0"] if i == 0 else t[f"wd{i}"], out=od)
-                    torch.mm(hv, t["av0"] if i == 0 else t[f"wv{i}"], out=ov)
-                    hd = torch.maximum(od, t[f"cd{i}"], out=od)
-                    hv = ov.relu_() if i == n_layers - 1 else torch.maximum(ov, t[f"cv{i}"], out=ov)
-                else:
-                    torch.addmm(t[f"bd{i}"], hd, t[f"wd{i}"], out=od)
-                    torch.addmm(t[f"bv{i}"], hv, t[f"wv{i}"], out=ov)
-                    hd, hv = od.relu_(), ov.relu_()
+                torch.addmm(t[f"bd{i}"], hd, t[f"wd{i}"], out=od)
+                torch.addmm(t[f"bv{i}"], hv, t[f"wv{i}"], out=ov)
+                hd, hv = od.relu_(), ov.relu_()
             torch.mv(hv, t["wv_out"], out=q)
             sc.add_(q)
             if step == horizon - 1 and states is None:
                 break
-            if shift:
-                torch.mm(hd, w_dout_t, out=d)
-            else:
-                torch.addmm(t["bd_out"], hd, w_dout_t, out=d)
+            torch.addmm(t["bd_out"], hd, w_dout_t, out=d)
             s.add_(d)
             if states is not None:
                 states[step, c0:c1] = s.index_select(1, dims)

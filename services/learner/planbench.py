@@ -170,12 +170,6 @@ def _breakdown(agent, obs: np.ndarray, iters: int) -> dict[str, float]:
     return {k: round(v, 3) for k, v in med.items()}
 
 
-def _uses_shift(lcfg: LearnerConfig) -> bool:
-    from services.learner.model import DynamicsModel, PlanNet
-
-    return PlanNet.base(DynamicsModel(lcfg.model_hidden)).shift
-
-
 def profile_ops(lcfg: LearnerConfig, iters: int = 3, top: int = 8) -> list[dict[str, Any]]:
     """Self CPU ms per plan of the heaviest aten ops (torch profiler)."""
     from torch.profiler import ProfilerActivity, profile
@@ -289,7 +283,6 @@ def run(
     }
     out["cpu"] = measure(lcfg, iters=iters, breakdown=True)
     out["cpu"]["torch_threads"] = torch.get_num_threads()
-    out["cpu"]["bias_free_layout"] = _uses_shift(lcfg)
     if profile:
         out["cpu"]["top_ops"] = profile_ops(lcfg)
     if cuda and torch.cuda.is_available():

@@ -35,7 +35,6 @@ def test_fast_rollout_matches_model_step_by_step():
     x0 = torch.tensor([0.05, -0.02, 0.1, 0.0, 0.01, -0.02, 0.0, 0.03, -0.04])
     u = torch.rand(16, 6, 2) * 2 - 1
     net = PlanNet.from_model(m, x0[7:9], torch.device("cpu"))
-    assert net.shift  # the bias-free layout reproduced the model on its probe
     engine = RolloutEngine()
     score, states = engine.rollout(net, x0, u, state_dims=(0, 1, 4))
     with torch.no_grad():
@@ -60,12 +59,6 @@ def test_fast_rollout_matches_model_step_by_step():
         split.close()
     torch.testing.assert_close(score3, score, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(states3, states, rtol=1e-5, atol=1e-6)
-    # the plain layout (biases in every GEMM) gives the same rollout
-    plain = PlanNet.from_model(m, x0[7:9], torch.device("cpu"), shift=False)
-    assert not plain.shift
-    score4, states4 = engine.rollout(plain, x0, u, state_dims=(0, 1, 4))
-    torch.testing.assert_close(score4, ref_score, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(states4, states, rtol=1e-4, atol=1e-5)
 
 
 def test_buffer_fills_next_action_and_marks_chain_breaks():
