@@ -5,18 +5,37 @@
 Publishes States at 60 Hz of a puck that the latest Command accelerates
 (a ≈ k·g·sin(tilt), as on the plate) and declares liveliness for "sim",
 "perception" and "actuation", so a supervisor watching those runs its run.
+``--clock-rtf R`` also publishes a sim Clock running R times real time (and
+States at 60 Hz of that sim time).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 
 from shared import schemas as s
 from shared.bus import Publisher, Subscriber, declare_alive, open_session
+from tests.procs import REPO, Proc
+
+
+class FakeRigProc(Proc):
+    """This module as a test process (``python -m tests.fake_rig ARGS``), with Proc's stop() and logs."""
+
+    def __init__(self, *args: str, name: str = "fake_rig"):
+        self.args = [sys.executable, "-m", "tests.fake_rig", *args]
+        self.name = name
+        self.log = tempfile.NamedTemporaryFile(prefix=f"softstewart-{name}-", suffix=".log", delete=False)
+        self.p = subprocess.Popen(self.args, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, start_new_session=True,
+                                  env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
 def main() -> None:
@@ -24,13 +43,20 @@ def main() -> None:
     ap.add_argument("--connect", required=True)
     ap.add_argument("--seconds", type=float, default=0.0)
     ap.add_argument("--rig", default="sim")
+    ap.add_argument("--clock-rtf", type=float, default=0.0, help="publish a sim Clock this many times real time")
     a = ap.parse_args()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with open_session(connect=[a.connect]) as sess:
         tokens = [declare_alive(sess, a.rig, n) for n in ("sim", "perception", "actuation")]
-        pub = Publisher(sess, "state", a.rig)
+        clock_pub = Publisher(sess, "clock", a.rig) if a.clock_rtf > 0 else None
+        t_wall0 = time.time_ns()
+
+        def sim_now() -> int:
+            return t_wall0 + int(a.clock_rtf * (time.time_ns() - t_wall0))
+
+        pub = Publisher(sess, "state", a.rig, clock=sim_now if clock_pub else time.time_ns)
         cmd = Subscriber(sess, "command", a.rig)
         x, y, vx, vy = 0.05, -0.03, 0.0, 0.0
         dt = 1 / 60
@@ -44,7 +70,9 @@ def main() -> None:
             y = max(-0.18, min(0.18, y + vy * dt))
             pub.put(s.State(capture_stamp_ns=time.time_ns(), puck_xy_m=(x, y), puck_vel_mps=(vx, vy),
                             plate_rpy_rad=(roll, pitch, 0.0), puck_valid=True, plate_valid=True))
-            stop.wait(dt)
+            if clock_pub is not None:
+                clock_pub.put(s.Clock(sim_time_ns=sim_now()))
+            stop.wait(dt / max(a.clock_rtf, 1.0))
         for t in tokens:
             t.undeclare()
         cmd.close()

@@ -3,29 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import tempfile
 import time
 
 import pytest
 
-from tests.procs import REPO, Proc
+from tests.fake_rig import FakeRigProc
 
 pytestmark = [pytest.mark.timeout(120)]
-
-
-class Module(Proc):
-    """A Proc running ``python -m <module>`` (a test helper) instead of the CLI; same stop() and logs."""
-
-    def __init__(self, module, *args, name):
-        self.args = [sys.executable, "-m", module, *args]
-        self.name = name
-        self.log = tempfile.NamedTemporaryFile(prefix=f"softstewart-{name}-", suffix=".log", delete=False)
-        self.p = subprocess.Popen(self.args, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, start_new_session=True,
-                                  env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
 def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, procs, tmp_path):
@@ -34,7 +18,7 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
 
     procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
     procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
-    rig = Module("tests.fake_rig", "--connect", router, name="fake_rig")
+    rig = FakeRigProc("--connect", router, name="fake_rig")
     procs.items.append(rig)
     with open_session(connect=[router]) as s:
         def status():
@@ -64,7 +48,7 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
         step = st["step"]
         time.sleep(1.0)
         assert status()["step"] == step
-        rig2 = Module("tests.fake_rig", "--connect", router, name="fake_rig2")
+        rig2 = FakeRigProc("--connect", router, name="fake_rig2")
         procs.items.append(rig2)
         wait(lambda st: st["state"] == "train" and st["step"] > step + 5, 30, "the resumed run")
 

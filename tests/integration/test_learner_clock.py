@@ -1,0 +1,44 @@
+"""The learner follows the sim clock: its control rate is the task's rate in sim time."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from tests.fake_rig import FakeRigProc
+
+pytestmark = [pytest.mark.timeout(120)]
+
+
+def test_control_rate_is_in_sim_time_when_the_sim_publishes_a_clock(router, procs, tmp_path):
+    from shared.bus import Subscriber, open_session, request
+    from shared.topics import query_key
+
+    rtf = 2.5
+    procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
+    procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
+    procs.items.append(FakeRigProc("--connect", router, "--clock-rtf", str(rtf), name="fake_rig"))
+    with open_session(connect=[router]) as s:
+        deadline = time.monotonic() + 30
+        rep = {}
+        while time.monotonic() < deadline:
+            try:
+                rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "c"}, timeout_s=2.0)
+                break
+            except Exception:
+                time.sleep(0.3)
+        assert rep.get("ok"), rep
+        got = []
+        cmds = Subscriber(s, "command", "sim", on_msg=lambda m: got.append((time.monotonic(), m.stamp_ns)))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(got) < 60:
+            time.sleep(0.1)
+        cmds.close()
+    assert len(got) >= 60, procs.dump()
+    wall = np.diff([t for t, _ in got[10:]])
+    sim = np.diff([st for _, st in got[10:]]) / 1e9
+    # centre task: 10 Hz in sim time, which runs 2.5x faster than the wall clock
+    assert np.median(sim) == pytest.approx(0.1, abs=0.01)
+    assert np.median(wall) == pytest.approx(0.1 / rtf, rel=0.3)
