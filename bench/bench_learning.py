@@ -1,6 +1,6 @@
 """Learning benchmark: `softstewart train` for each algorithm × seed, then a JSON summary on stdout.
 
-    .venv/bin/python bench/bench_learning.py --algos mppi,maxdiff,sac --seeds 0,1,2,3,4 \
+    .venv/bin/python bench/bench_learning.py --algos mppi,maxdiff,sac --seeds 0,1,2,3,4 --jobs 1 \
         --task center --steps 10000 --out runs/bench-center
 
 Each run is its own subprocess (``python -m services.cli train ... --json``)
@@ -42,6 +42,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--samples", type=int, default=None)
     p.add_argument("--horizon", type=int, default=None)
     p.add_argument("--device", default=None)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per run (1 with --jobs > 1)")
+    p.add_argument("--jobs", type=int, default=1, help="runs at the same time (each its own process)")
     p.add_argument("--preset", default=None, help="e.g. cpu")
     p.add_argument("--config", default=None, help="TOML merged over the preset")
     p.add_argument("--eval-steps", type=int, default=None, help="shorten the evaluation (smoke runs)")
@@ -61,6 +63,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         p.error("need at least one algorithm and one seed")
     if a.steps is not None and a.steps <= 0:
         p.error("--steps must be > 0")
+    if a.jobs < 1:
+        p.error("--jobs must be >= 1")
+    if a.threads is None and a.jobs > 1:
+        a.threads = 1  # parallel runs on one CPU must not each claim every core
     return a
 
 
@@ -105,6 +111,8 @@ def _one(a: argparse.Namespace, algo: str, seed: int, run_dir: Path) -> dict:
         cmd += ["--steps", str(a.steps)]
     if a.device:
         cmd += ["--device", a.device]
+    if a.threads is not None:
+        cmd += ["--threads", str(a.threads)]
     if a.eval_steps is not None:
         cmd += ["--eval-steps", str(a.eval_steps)]
     t0 = time.perf_counter()
@@ -173,34 +181,42 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out) if a.out else REPO / "runs" / f"bench-{a.task}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    results = []
-    total = len(a.algos) * len(a.seeds)
-    for algo in a.algos:
-        for seed in a.seeds:
-            run_dir = out / f"{algo}-s{seed}"
+    jobs = [(algo, seed) for algo in a.algos for seed in a.seeds]
+
+    def report(k: int, res: dict) -> None:
+        tag = f"[bench] {k + 1}/{len(jobs)} {res['algo']} seed {res['seed']}"
+        if res["ok"]:
+            ev = res["eval"]
             print(
-                f"[bench] {len(results) + 1}/{total} {algo} seed {seed} → {run_dir}",
+                f"{tag}: mean error {100 * ev['mean_error_m']:.2f} ± {100 * ev['std_error_m']:.2f} cm, "
+                f"{res['wall_s']:.0f} s",
                 file=sys.stderr,
                 flush=True,
             )
-            try:
-                res = _one(a, algo, seed, run_dir)
-            except KeyboardInterrupt:
-                print("[bench] interrupted; re-run the same command to resume", file=sys.stderr)
-                return 130
-            res.setdefault("algo", algo)
-            res.setdefault("seed", seed)
-            results.append(res)
-            if res["ok"]:
-                ev = res["eval"]
-                print(
-                    f"[bench]   mean error {100 * ev['mean_error_m']:.2f} ± {100 * ev['std_error_m']:.2f} cm, "
-                    f"{res['wall_s']:.0f} s",
-                    file=sys.stderr,
-                    flush=True,
-                )
-            else:
-                print(f"[bench]   FAILED: {res['error']}", file=sys.stderr, flush=True)
+        else:
+            print(f"{tag}: FAILED: {res['error']}", file=sys.stderr, flush=True)
+
+    def one(k: int) -> dict:
+        algo, seed = jobs[k]
+        res = _one(a, algo, seed, out / f"{algo}-s{seed}")
+        res.setdefault("algo", algo)
+        res.setdefault("seed", seed)
+        report(k, res)
+        return res
+
+    print(f"[bench] {len(jobs)} runs, {a.jobs} at a time → {out}", file=sys.stderr, flush=True)
+    try:
+        if a.jobs == 1:
+            results = [one(k) for k in range(len(jobs))]
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            # threads only wait on subprocesses; the runs themselves are separate processes
+            with ThreadPoolExecutor(max_workers=a.jobs) as pool:
+                results = list(pool.map(one, range(len(jobs))))
+    except KeyboardInterrupt:
+        print("[bench] interrupted; re-run the same command to resume", file=sys.stderr)
+        return 130
     summary = {
         "bench": "learning",
         "task": a.task,

@@ -37,6 +37,7 @@ def resolve_config(
     preset: str | None,
     fault_at: int | None = None,
     fault_kind: str | None = None,
+    threads: int | None = None,
 ):
     """The run's Config from the options (preset ← --preset or --task, then --config, then flags)."""
     from services.trainer import TrainError
@@ -60,6 +61,8 @@ def resolve_config(
         over["learner.horizon"] = horizon
     if device is not None:
         over["learner.device"] = device
+    if threads is not None:
+        over["learner.threads"] = threads
     if fault_at is not None:
         over["supervisor.fault_at_step"] = fault_at
     if fault_kind is not None:
@@ -73,8 +76,10 @@ def resolve_config(
     return cfg
 
 
-def _resume_config(run_dir: Path, given: dict, steps: int | None, device: str | None):
-    """The resumed run's own config; only --steps and --device may change it."""
+def _resume_config(
+    run_dir: Path, given: dict, steps: int | None, device: str | None, threads: int | None = None
+):
+    """The resumed run's own config; only --steps, --device and --threads may change it."""
     from services.trainer import TrainError, latest_checkpoint, read_run_config
     from shared.config import ConfigError, replace
 
@@ -92,7 +97,7 @@ def _resume_config(run_dir: Path, given: dict, steps: int | None, device: str | 
         if value is not None and value != have[key]:
             raise TrainError(
                 f"--resume {run_dir}: that run has {key} {have[key]!r}, not {value!r} "
-                "(a resumed run keeps its config; only --steps and --device may change)"
+                "(a resumed run keeps its config; only --steps, --device and --threads may change)"
             )
     if latest_checkpoint(run_dir) is None:
         raise TrainError(f"--resume {run_dir}: the run has no complete checkpoint")
@@ -101,6 +106,8 @@ def _resume_config(run_dir: Path, given: dict, steps: int | None, device: str | 
         over["task.train_steps"] = steps
     if device is not None:
         over["learner.device"] = device
+    if threads is not None:
+        over["learner.threads"] = threads
     try:
         return replace(cfg, **over) if over else cfg
     except ConfigError as e:
@@ -128,6 +135,7 @@ def register(app: typer.Typer) -> None:
         samples: Optional[int] = typer.Option(None, help="MPPI samples"),
         horizon: Optional[int] = typer.Option(None, help="MPPI planning horizon"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda | cuda:N"),
+        threads: Optional[int] = typer.Option(None, help="torch CPU threads (0: one per core)"),
         out: Optional[Path] = typer.Option(
             None, help="run directory (default: runs/<algo>-<task>-s<seed>-<time>)"
         ),
@@ -154,7 +162,7 @@ def register(app: typer.Typer) -> None:
                     raise TrainError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
                 if task is not None and task not in TASKS:
                     raise TrainError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-                cfg = _resume_config(resume, given, steps, device)
+                cfg = _resume_config(resume, given, steps, device, threads)
                 run_dir = resume
             else:
                 cfg = resolve_config(
@@ -169,6 +177,7 @@ def register(app: typer.Typer) -> None:
                     preset=preset,
                     fault_at=fault_at,
                     fault_kind=fault,
+                    threads=threads,
                 )
                 if out is None:
                     stamp = time.strftime("%Y%m%d-%H%M%S")
