@@ -308,8 +308,14 @@ class LearnerService:
             cfg = self._local_overrides(self._fetch_run_config(run_id))
             self.ckpt_dir = self._ckpt_root(run_id)
             if (self.ckpt_dir / CHECKPOINT_FILE).exists():
-                log.warning("run %s already has a learner checkpoint in %s; pass --resume to continue it",
-                            run_id, self.ckpt_dir)
+                # a fresh agent must not overwrite what an earlier learner of this run learned
+                keep = self.ckpt_dir / f"prev-{int(time.time())}"
+                keep.mkdir(parents=True, exist_ok=True)
+                for f in (CHECKPOINT_FILE, META_FILE):
+                    if (self.ckpt_dir / f).exists():
+                        (self.ckpt_dir / f).replace(keep / f)
+                log.warning("run %s already had a learner checkpoint; moved it to %s (pass --resume to continue "
+                            "from a checkpoint)", run_id, keep)
             agent = self._build_agent(cfg)
             self.observed = 0
             self.updates = 0
