@@ -1,7 +1,12 @@
 """Learning benchmark: `softstewart train` for each algorithm × seed, then a JSON summary on stdout.
 
-    .venv/bin/python bench/bench_learning.py --algos mppi,maxdiff,sac --seeds 0,1,2,3,4 --jobs 1 \
-        --task center --steps 10000 --out runs/bench-center
+    .venv/bin/python bench/bench_learning.py --profile paper --algos mppi,maxdiff,sac \
+        --seeds 0,1,2,3,4 --task center --out runs/bench-center
+
+``--profile quick`` (the default, so that ``just bench`` finishes in minutes on
+a laptop) trains 300 steps with 256 samples × 10 steps and evaluates 30 steps
+per setpoint; ``--profile paper`` keeps the preset's Table II values (10,000 /
+100,000 steps, 4096 × 20, full evaluation). Explicit flags override either.
 
 Each run is its own subprocess (``python -m services.cli train ... --json``)
 with its own run directory ``OUT/<algo>-s<seed>``. Built for long, unattended
@@ -27,6 +32,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 ALGOS = ("mppi", "maxdiff", "sac", "pd")
+PROFILES = {
+    "quick": {"steps": 300, "samples": 256, "horizon": 10, "eval_steps": 30},
+    "paper": {},  # the preset's Table II values
+}
 
 
 def _csv(text: str, cast=str) -> list:
@@ -50,7 +59,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", default=None, help="benchmark directory (default: runs/bench-<task>-<time>)")
     p.add_argument("--timeout-s", type=float, default=0, help="per-run wall limit; 0 = none")
     p.add_argument("--fresh", action="store_true", help="never reuse or resume existing run directories")
+    p.add_argument(
+        "--profile", default="quick", choices=tuple(PROFILES), help="default sizes (flags override)"
+    )
     a = p.parse_args(argv)
+    for key, value in PROFILES[a.profile].items():
+        if getattr(a, key) is None:
+            setattr(a, key, value)
     a.algos = _csv(a.algos)
     bad = [x for x in a.algos if x not in ALGOS]
     if bad:
@@ -87,7 +102,8 @@ def _one(a: argparse.Namespace, algo: str, seed: int, run_dir: Path) -> dict:
     if not a.fresh and summary_file.is_file():
         try:
             s = json.loads(summary_file.read_text())
-            if a.steps is None or s.get("steps") == a.steps:
+            wanted = {"steps": a.steps, "samples": a.samples, "horizon": a.horizon}
+            if all(v is None or s.get(k) == v for k, v in wanted.items()):
                 s["reused"] = True
                 return {"ok": True, **s}
         except json.JSONDecodeError:
@@ -220,7 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "bench": "learning",
         "task": a.task,
+        "profile": a.profile,
         "steps": a.steps,
+        "samples": a.samples,
+        "horizon": a.horizon,
         "seeds": a.seeds,
         "out": str(out),
         "wall_s": time.perf_counter() - t0,
