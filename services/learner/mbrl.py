@@ -151,11 +151,16 @@ class ModelBasedAgent(Agent):
             return {}
         norm = self.buffer.normaliser()
         sums: dict[str, float] = {}
+        skipped = 0
         with self._lock:
             self.model.set_normaliser(**norm)
         for _ in range(self.cfg.updates_per_step):
             batch = self.buffer.sample(self.cfg.batch_size, self.device)
             loss, parts = self.model.loss(batch, self.cfg.value_gamma)
+            if not torch.isfinite(loss):
+                # a diverging step would poison every weight and, through them, every plan
+                skipped += 1
+                continue
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             with self._lock:
@@ -164,8 +169,11 @@ class ModelBasedAgent(Agent):
                 sums[k] = sums.get(k, 0.0) + v
             self.updates_done += 1
         self._refresh_base()
-        n = self.cfg.updates_per_step
-        return {k: v / n for k, v in sums.items()}
+        n = max(1, self.cfg.updates_per_step - skipped)
+        out = {k: v / n for k, v in sums.items()}
+        if skipped:
+            out["skipped_nonfinite"] = float(skipped)
+        return out
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

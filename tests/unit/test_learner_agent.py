@@ -171,3 +171,21 @@ def test_planning_while_another_thread_trains_and_checkpoints(tmp_path):
     fresh = make_agent(cfg_for("maxdiff"))
     fresh.load(tmp_path / "live.pt")  # a checkpoint taken mid-planning loads
     assert len(fresh.buffer) >= 21
+
+
+def test_a_non_finite_loss_is_skipped_not_learned(monkeypatch):
+    agent = make_agent(cfg_for("mppi"))
+    run(agent, START.copy(), 20, learn=False)
+    before = {k: v.clone() for k, v in agent.model.state_dict().items()}
+    real = agent.model.loss
+
+    def bad_loss(batch, gamma):
+        loss, parts = real(batch, gamma)
+        return loss * float("nan"), parts
+
+    monkeypatch.setattr(agent.model, "loss", bad_loss)
+    out = agent.update()
+    assert out["skipped_nonfinite"] == 2.0
+    after = agent.model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if "mean" not in k and "std" not in k)
+    assert np.all(np.isfinite(agent.act(START)))
