@@ -120,6 +120,7 @@ def register(app: typer.Typer) -> None:
         set_: list[str] = typer.Option([], "--set", help=SET_HELP),
         run_id: Optional[str] = typer.Option(None, help="name of the run (default: time-task-algo)"),
         eval_steps: Optional[int] = typer.Option(None, help="evaluation steps per setpoint (default: the task's)"),
+        resume: Optional[str] = typer.Option(None, help="continue run ID from its records (its supervisor died)"),
         connect: list[str] = typer.Option(DEFAULT_CONNECT, help=CONNECT_HELP),
         rig: str = typer.Option("sim", help=RIG_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the reply as one JSON object"),
@@ -134,6 +135,12 @@ def register(app: typer.Typer) -> None:
             fail(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
         if eval_steps is not None and eval_steps <= 0:
             fail("--eval-steps must be > 0")
+        if resume is not None:
+            if any(x is not None for x in (algo, task, preset, config, run_id, eval_steps)) or set_:
+                fail("--resume continues a run with its own config: give no other run options")
+            _print(_rpc(connect, rig, {"op": "start", "resume": True, "run_id": resume}), as_json,
+                   keys=("run_id", "state", "step", "dir"))
+            return
         req = {"op": "start", "algo": algo, "task": task, "preset": preset, "overrides": parse_sets(set_),
                "run_id": run_id, "eval_steps": eval_steps}
         if config is not None:

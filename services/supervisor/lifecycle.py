@@ -141,12 +141,30 @@ class Lifecycle:
         return out
 
     # -- requests ----------------------------------------------------------------------------
+    def restore(self, step: int, train_step: int, faults: list[tuple[int, str]]) -> None:
+        """Continue a run a previous supervisor counted (from its records), before ``start``.
+
+        Training continues at ``train_step``; a run whose training was over
+        evaluates again from the first leg (an interrupted evaluation is not
+        pieced together from two supervisors' halves).
+        """
+        if self.phase != "idle":
+            raise LifecycleError(f"run {self.run_id} has already started (it is {self.phase})")
+        if step < 0 or not 0 <= train_step <= step:
+            raise LifecycleError(f"cannot restore run {self.run_id} at step {step}, training step {train_step}")
+        self.step, self.train_step = int(step), min(int(train_step), self.schedule.train_steps)
+        self.faults_injected = [(int(a), str(k)) for a, k in faults]
+
     def start(self) -> list[Effect]:
         if self.phase != "idle":
             raise LifecycleError(f"run {self.run_id} has already started (it is {self.phase})")
         self.phase = "train"
-        effects = [Effect("start", 0, {"train_steps": self.schedule.train_steps})]
-        effects += self._train_step_effects()
+        effects = [Effect("start", self.step, {"train_steps": self.schedule.train_steps,
+                                               "from_train_step": self.train_step})]
+        if self.train_step >= self.schedule.train_steps:
+            effects += self._begin_eval(after="stop") if self.eval_after_train else self.stop("training done")
+        else:
+            effects += self._train_step_effects(restart=self.step > 0)
         if self.reasons:  # a watched service was already missing when the run started
             effects += self._enter_pause(sorted(self.reasons))
         return effects
@@ -252,13 +270,13 @@ class Lifecycle:
             return self._end_eval()
         return []
 
-    def _train_step_effects(self) -> list[Effect]:
+    def _train_step_effects(self, restart: bool = False) -> list[Effect]:
         plan = self.schedule.at(self.train_step)
         out = []
-        if plan.new_setpoint:
+        if plan.new_setpoint or restart:
             xy, _, index = self.setpoint()
             out.append(Effect("setpoint", self.step, {"xy_m": list(xy), "phase": "train", "index": index}))
-        if plan.fault is not None:
+        if plan.fault is not None and not (restart and self.faults_injected):
             self.faults_injected.append((self.step, plan.fault))
             out.append(Effect("fault", self.step, {"fault": plan.fault, "scheduled": True}))
         return out

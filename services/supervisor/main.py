@@ -34,7 +34,13 @@ from pathlib import Path
 from typing import Any
 
 from services.supervisor.lifecycle import OPERATOR, Effect, Lifecycle, LifecycleError
-from services.supervisor.records import RunRecorder, TransitionAssembler, check_run_id, new_run_id
+from services.supervisor.records import (
+    RunRecorder,
+    TransitionAssembler,
+    check_run_id,
+    new_run_id,
+    recorded_progress,
+)
 from services.supervisor.watchdog import Watchdog
 from shared import schemas as s
 from shared.config import Config, ConfigError, load_config, replace, to_toml
@@ -455,12 +461,48 @@ class SupervisorService:
         raise RequestError(f"unknown op {op!r}; one of start, status, pause, resume, stop, eval, fault, config, "
                            "services")
 
+    def _continue(self, req: dict) -> dict:
+        """Continue a recorded run (its supervisor died): same config, step counts from its records."""
+        run_id = req.get("run_id") or ""
+        try:
+            check_run_id(run_id)
+            prog = recorded_progress(self.run_dir(run_id))
+        except ValueError as e:
+            raise RequestError(f"cannot continue run {run_id!r}: {e}") from None
+        if prog["meta"].get("status") == "stopped":
+            raise RequestError(f"run {run_id} was stopped; start a new run instead")
+        try:
+            base = load_config(path=self.run_dir(run_id) / "config.toml")
+        except ConfigError as e:
+            raise RequestError(str(e)) from None
+        cfg = run_config(self.cfg, {"config_toml": to_toml(base), "preset": base.preset})
+        eval_steps = prog["meta"].get("eval_steps_per_setpoint")
+        run = Lifecycle(run_id, cfg, eval_after_train=cfg.supervisor.eval_after_train,
+                        eval_steps_per_setpoint=eval_steps)
+        run.restore(prog["step"], prog["train_step"], prog["faults"])
+        recorder = RunRecorder(cfg.supervisor.runs_dir, run_id, cfg, prog["meta"], resume=True)
+        recorder.update_meta(status="running", continued_utc=time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
+        self._close_recorder()
+        self.run, self.recorder = run, recorder
+        self.assembler = TransitionAssembler(cfg.reward)
+        self._pending_fault_step = {}
+        for name in self.watchdog.lost:
+            run.pause(f"service:{name}")
+        self._event("continue", {"step": prog["step"], "train_step": prog["train_step"]})
+        self._apply(run.start())
+        self._publish_schedule()
+        log.info("run %s continued at step %d (training step %d)", run_id, run.step, run.train_step)
+        return {"run_id": run_id, "dir": str(recorder.dir), "state": run.phase, "step": run.step,
+                "train_step": run.train_step}
+
     def run_dir(self, run_id: str) -> Path:
         return Path(self.cfg.supervisor.runs_dir) / run_id
 
     def _start(self, req: dict) -> dict:
         if self.run is not None and self.run.phase not in ("stopped", "idle"):
             raise RequestError(f"run {self.run.run_id} is {self.run.phase}; stop it before starting another")
+        if req.get("resume"):
+            return self._continue(req)
         cfg = run_config(self.cfg, req)
         run_id = req.get("run_id") or new_run_id(cfg.learner.algo, cfg.task.name)
         try:

@@ -183,6 +183,30 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return rows
 
 
+def recorded_progress(run_dir: str | Path) -> dict[str, Any]:
+    """Where a recorded run got to: next step, next training step, faults injected, its metadata.
+
+    For a supervisor that continues a run its predecessor recorded (after a crash).
+    """
+    d = Path(run_dir)
+    if not (d / "config.toml").is_file() or not (d / "run.json").is_file():
+        raise ValueError(f"{d} is not a run directory (no config.toml / run.json)")
+    step = train_step = 0
+    if (d / "transitions.jsonl").is_file():
+        for r in read_jsonl(d / "transitions.jsonl"):
+            step = max(step, int(r.get("step", -1)) + 1)
+            if r.get("phase") == "train" and "train_step" in r:
+                train_step = max(train_step, int(r["train_step"]) + 1)
+    faults = []
+    if (d / "events.jsonl").is_file():
+        for e in read_jsonl(d / "events.jsonl"):
+            if e.get("kind") == "fault" and "fault" in e:
+                faults.append((int(e.get("step", 0)), str(e["fault"])))
+            step = max(step, int(e.get("step", 0)))
+    return {"step": step, "train_step": train_step, "faults": faults,
+            "meta": json.loads((d / "run.json").read_text())}
+
+
 @dataclass
 class _Pending:
     step: int

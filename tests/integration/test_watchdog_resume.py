@@ -70,3 +70,50 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
         ev = json.loads((tmp_path / "w" / "eval.json").read_text())
         assert ev["n_segments"] == 6 and ev["protocol"] == "corners"
         assert time.monotonic() - t_eval < 60
+
+
+def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_run(router, procs, tmp_path):
+    from shared.bus import BusError, Subscriber, open_session, request
+    from shared.topics import query_key
+
+    sup = procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
+    procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
+    procs.items.append(FakeRigProc("--connect", router, name="fake_rig"))
+    with open_session(connect=[router]) as s:
+        def ask(payload, timeout_s=30.0):
+            deadline = time.monotonic() + timeout_s
+            while True:
+                try:
+                    return request(s, query_key("sim"), payload, timeout_s=2.0)
+                except BusError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.2)
+
+        assert ask({"op": "start", "algo": "pd", "run_id": "k"})["ok"]
+        deadline = time.monotonic() + 60
+        while ask({"op": "status"})["step"] < 10 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        cmds = []
+        sub = Subscriber(s, "command", "sim", on_msg=lambda m: cmds.append(time.monotonic()))
+        sup.signal(9)
+        sup.wait(10)
+        t_kill = time.monotonic()
+        time.sleep(2.0)
+        # without a fresh schedule the learner holds (learner_service.schedule_max_age_s = 1 s)
+        assert not [t for t in cmds if t > t_kill + 1.2], "the learner kept acting without a supervisor"
+        procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor2")
+        rep = ask({"op": "start", "resume": True, "run_id": "k"})
+        assert rep["ok"] and rep["step"] >= 10, rep
+        step0 = rep["step"]
+        deadline = time.monotonic() + 30
+        while ask({"op": "status"})["step"] < step0 + 10 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        st = ask({"op": "stop"})
+        sub.close()
+    assert st["step"] >= step0 + 10, procs.dump()
+    steps = [json.loads(x)["step"] for x in (tmp_path / "k" / "transitions.jsonl").read_text().splitlines()
+             if x.endswith("}")]
+    assert len(steps) == len(set(steps)) and max(steps) >= step0 + 9  # no step recorded twice
+    events = [json.loads(x)["kind"] for x in (tmp_path / "k" / "events.jsonl").read_text().splitlines()]
+    assert "continue" in events and events[-1] == "stop"

@@ -146,3 +146,19 @@ def test_centre_task_keeps_the_setpoint_at_the_centre_and_evaluates_from_six_cor
     segs = [e for e in eff if e.kind == "eval_segment"]
     assert segs[0].data["release_xy_m"] is not None
     assert len(lc.segments) == 6
+
+
+def test_a_restored_run_continues_its_schedule_where_the_records_left_it():
+    cfg = tiny(**{"supervisor.fault_at_step": 30})
+    lc = Lifecycle("r1", cfg, eval_steps_per_setpoint=3)
+    lc.restore(step=25, train_step=25, faults=[])
+    eff = lc.start()
+    assert kinds(eff) == ["start", "setpoint"]  # the setpoint in force is published again at once
+    assert lc.step == 25 and lc.setpoint()[2] == 1  # still the second curriculum setpoint
+    assert [e.step for e in run_steps(lc, 5) if e.kind == "fault"] == [30]
+    # training was over: the evaluation runs again from its first leg
+    done = Lifecycle("r2", cfg, eval_steps_per_setpoint=3)
+    done.restore(step=65, train_step=60, faults=[(30, "buckle")])
+    assert kinds(done.start())[:3] == ["start", "eval_start", "eval_segment"] and done.phase == "eval"
+    with pytest.raises(LifecycleError):
+        Lifecycle("r3", cfg).restore(step=3, train_step=5, faults=[])

@@ -90,3 +90,19 @@ def test_a_supervised_run_directory_is_what_softstewart_report_reads(tmp_path):
         assert z["paths_xy_m"].shape == (6, 5, 2) and z["released"].all()
     files = make_report([tmp_path / "r"], tmp_path / "report")
     assert any(f.name == "eval_paths.png" for f in files)
+
+
+def test_recorded_progress_is_where_a_continuing_supervisor_starts(tmp_path):
+    from services.supervisor.records import recorded_progress
+
+    cfg = load_config("center")
+    rec = RunRecorder(tmp_path, "r", cfg, {"algo": "pd"})
+    for k in range(7):
+        rec.transition({"step": k, "phase": "train", "train_step": k})
+    rec.event("fault", 4, {"fault": "buckle"})
+    rec._files["transitions"].write('{"step": 99, "pha')  # torn by the crash
+    prog = recorded_progress(tmp_path / "r")
+    assert (prog["step"], prog["train_step"], prog["faults"]) == (7, 7, [(4, "buckle")])
+    assert prog["meta"]["status"] == "running"
+    with pytest.raises(ValueError, match="not a run directory"):
+        recorded_progress(tmp_path / "nope")
