@@ -19,7 +19,8 @@ the servos' torque off on its way out.
 Restart policy (declared, not hand-coded per service): a service that dies
 on its own is restarted up to ``max_restarts`` times with a doubling backoff;
 the learner is restarted with ``--resume`` on the current run, so the run
-continues where it paused. The router is not restarted (everything else
+continues where it paused, and a restarted supervisor is asked to continue the
+run from its records. The router is not restarted (everything else
 would have to reconnect anyway): its loss ends ``up``.
 """
 
@@ -180,6 +181,7 @@ class Up:
         self.stopping = False
         self.run_id: str | None = None
         self.session = None
+        self._continue_at: float | None = None
 
     def _check_not_running(self) -> None:
         if self.pidfile.exists():
@@ -301,6 +303,24 @@ class Up:
                 svc.next_restart_at = 0.0
                 svc.start(self.dir, extra)
                 self._write_pidfile()
+                if svc.name == "supervisor" and self.run_id:
+                    self._continue_at = time.monotonic() + 1.0  # once it answers: continue the run
+
+    def continue_run(self) -> None:
+        """A restarted supervisor continues the run from its records (retried until it answers)."""
+        if self._continue_at is None or time.monotonic() < self._continue_at:
+            return
+        try:
+            rep = self._rpc({"op": "start", "resume": True, "run_id": self.run_id}, timeout_s=2.0)
+        except Exception:
+            self._continue_at = time.monotonic() + 1.0
+            return
+        self._continue_at = None
+        if rep.get("ok"):
+            print(f"[up] run {self.run_id} continued at step {rep.get('step')}", flush=True)
+        else:
+            print(f"[up] the restarted supervisor could not continue run {self.run_id}: {rep.get('error')}",
+                  flush=True)
 
     def shutdown(self) -> None:
         self.stopping = True
@@ -362,6 +382,7 @@ def up(o: dict[str, str]) -> int:
         )
         while not u.stopping:
             u.check_children()
+            u.continue_run()
             time.sleep(0.2)
         return 0
     except UpError as e:
