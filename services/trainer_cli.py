@@ -41,7 +41,7 @@ def resolve_config(
 ):
     """The run's Config from the options (preset ← --preset or --task, then --config, then flags)."""
     from services.trainer import TrainError
-    from shared.config import ConfigError, load_config
+    from shared.config import ConfigError, load_config, replace
 
     if algo is not None and algo not in ALGOS:
         raise TrainError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
@@ -69,11 +69,30 @@ def resolve_config(
         over["supervisor.fault_kind"] = fault_kind
     try:
         cfg = load_config(preset or task or "center", config_file, over)
+        if steps is not None and cfg.task.curriculum_steps > 0 and not _sets_curriculum(config_file):
+            # the curriculum ends at the same fraction of a shortened run as in the paper's
+            # (50,000 of 100,000), where the α decay also starts
+            base = load_config(preset or task or "center", config_file)
+            frac = base.task.curriculum_steps / base.task.train_steps
+            cfg = replace(cfg, **{"task.curriculum_steps": max(1, round(steps * frac))})
     except ConfigError as e:
         raise TrainError(str(e)) from None
     if task is not None and cfg.task.name != task:
         raise TrainError(f"--task {task} contradicts the preset/config, whose task is {cfg.task.name!r}")
     return cfg
+
+
+def _sets_curriculum(config_file: Path | None) -> bool:
+    """Whether the user's TOML sets task.curriculum_steps itself."""
+    if config_file is None:
+        return False
+    import tomllib
+
+    try:
+        with open(config_file, "rb") as f:
+            return "curriculum_steps" in tomllib.load(f).get("task", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return False  # load_config has already reported a bad file
 
 
 def _resume_config(
@@ -130,7 +149,9 @@ def register(app: typer.Typer) -> None:
     def train(
         algo: Optional[str] = typer.Option(None, help="mppi | maxdiff | sac | pd (default: the config's)"),
         task: Optional[str] = typer.Option(None, help="center | arbitrary (selects the paper preset)"),
-        steps: Optional[int] = typer.Option(None, help="training steps (default: the preset's, Table II)"),
+        steps: Optional[int] = typer.Option(
+            None, help="training steps (default: the preset's, Table II); the curriculum scales with it"
+        ),
         seed: Optional[int] = typer.Option(None, help="seed of agent, sim and curriculum"),
         samples: Optional[int] = typer.Option(None, help="MPPI samples"),
         horizon: Optional[int] = typer.Option(None, help="MPPI planning horizon"),

@@ -472,3 +472,15 @@ def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(tmp_path):
     assert lines(split) == lines(whole)
     ev_w, ev_s = (json.loads((r / "eval.json").read_text()) for r in (whole, split))
     assert ev_s["mean_error_m"] == ev_w["mean_error_m"]
+
+
+def test_shortened_arbitrary_run_scales_its_curriculum(tmp_path):
+    from services.trainer_cli import resolve_config
+
+    opts = dict(seed=None, samples=None, horizon=None, device=None, preset=None, algo="pd", task="arbitrary")
+    cfg = resolve_config(steps=20_000, config_file=None, **opts)
+    assert (cfg.task.train_steps, cfg.task.curriculum_steps) == (20_000, 10_000)  # half, as 50k of 100k
+    assert resolve_config(steps=None, config_file=None, **opts).task.curriculum_steps == 50_000
+    mine = tmp_path / "mine.toml"
+    mine.write_text("[task]\ncurriculum_steps = 3000\n")
+    assert resolve_config(steps=20_000, config_file=mine, **opts).task.curriculum_steps == 3000
