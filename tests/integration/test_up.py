@@ -94,6 +94,19 @@ def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(t
             assert truth.latest() is not None and all(truth.latest().torque_on)
             run_dir = runs / st["run_id"]
             if how == "ctrl-c":
+                # the declared restart policy: a learner that dies is started again and the run goes on
+                os.kill(children["learner"], signal.SIGKILL)
+                step = st["step"]
+                while time.monotonic() - t0 < 90:
+                    st = request(s, query_key("sim"), {"op": "status"})
+                    if st["state"] == "train" and st["step"] > step + 5 and "restarting" in (
+                        tmp_path / "up.out"
+                    ).read_text():
+                        break
+                    time.sleep(0.3)
+                assert st["step"] > step + 5, (tmp_path / "up.out").read_text()
+                children = json.loads(pidfile.read_text())["children"]
+            if how == "ctrl-c":
                 up.send_signal(signal.SIGINT)
             else:
                 down = subprocess.Popen([sys.executable, "-m", "services.up", "down", f"runs={runs}"], cwd=REPO,
