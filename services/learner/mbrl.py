@@ -40,6 +40,16 @@ def resolve_device(name: str) -> torch.device:
     return dev
 
 
+def make_adam(params, **kw) -> torch.optim.Adam:
+    """Adam with the fused kernel (one pass over all parameters): the per-tensor loop of the
+    default implementation costs a few ms per step on a small CPU, time the planner needs."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, fused=True, **kw)
+    except (RuntimeError, ValueError):  # a device without a fused kernel
+        return torch.optim.Adam(params, foreach=True, **kw)
+
+
 def set_threads(cfg: LearnerConfig) -> None:
     """torch's intra-op threads for this process: ``cfg.threads``, or 1 when the planner
     splits its samples over its own ``plan_workers`` threads (each then runs single-threaded)."""
@@ -70,7 +80,7 @@ class ModelBasedAgent(Agent):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.model = DynamicsModel(cfg.model_hidden).to(self.device)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.opt = make_adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         # single-shot: nothing is ever evicted during a run of the configured length
         self.buffer = ReplayBuffer(
             OBS_DIM, ACT_DIM, max(cfg.buffer_capacity, min_capacity), PRED_DIMS, seed=cfg.seed + 1

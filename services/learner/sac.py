@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from services.learner.agent import ACT_DIM, OBS_DIM, Agent
-from services.learner.mbrl import as_obs, resolve_device, set_threads
+from services.learner.mbrl import as_obs, make_adam, resolve_device, set_threads
 from services.learner.model import PRED_DIMS, mlp
 from services.learner.replay import ReplayBuffer
 from shared.config import LearnerConfig
@@ -76,10 +76,9 @@ class SACAgent(Agent):
             self.q2 = mlp(OBS_DIM + ACT_DIM, h, 1).to(self.device)
             self.v = mlp(OBS_DIM, h, 1).to(self.device)
         self.v_targ = copy.deepcopy(self.v).requires_grad_(False)
-        opt = dict(lr=cfg.lr)
-        self.opt_pi = torch.optim.Adam(self.pi.parameters(), **opt)
-        self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], **opt)
-        self.opt_v = torch.optim.Adam(self.v.parameters(), **opt)
+        self.opt_pi = make_adam(self.pi.parameters(), lr=cfg.lr)
+        self.opt_q = make_adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr)
+        self.opt_v = make_adam(self.v.parameters(), lr=cfg.lr)
         self.buffer = ReplayBuffer(
             OBS_DIM, ACT_DIM, max(cfg.buffer_capacity, min_capacity), PRED_DIMS, seed=cfg.seed + 1
         )
