@@ -104,11 +104,14 @@ def measure(
         if th is not None:
             th.start()
         ms: list[float] = []
+        cpu_ms: list[float] = []
         try:
             for _ in range(iters):
+                c0 = time.process_time()
                 t0 = time.perf_counter()
                 agent.act(obs)
                 ms.append((time.perf_counter() - t0) * 1e3)
+                cpu_ms.append((time.process_time() - c0) * 1e3)
         finally:
             stop.set()
             if th is not None:
@@ -119,6 +122,9 @@ def measure(
         out: dict[str, Any] = {
             "samples": lcfg.samples,
             "plan_ms": st,
+            # CPU seconds the whole process spent per plan (all threads; with training, its share
+            # too): on a shared machine, cpu_ms / cores estimates the uncontended plan time
+            "process_cpu_ms_per_plan": _stats(cpu_ms)["median"],
             "gflops_per_s": round(flops / (st["median"] * 1e-3) / 1e9, 2),
             "gflop_per_plan": round(flops / 1e9, 3),
         }
@@ -229,6 +235,12 @@ def max_realtime_samples(
         else:
             hi = k
             break
+    while not lo and hi is not None and hi // 2 >= 16:  # even k_min fails: go down
+        k = hi // 2
+        if ok(k):
+            lo = k
+        else:
+            hi = k
     if lo and hi:
         step = max(1, min(64, lo // 4))
         for _ in range(refine_steps):
