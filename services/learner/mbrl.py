@@ -128,8 +128,8 @@ class ModelBasedAgent(Agent):
             self._plan_key = key
 
     def _refresh_base(self) -> None:
-        # the costly part of the snapshot (bias folding and its check), built in the thread
-        # that changed the weights, so the control thread only folds in its setpoint
+        # the bulk of the snapshot (normalisation folded into copied weights), built in the
+        # thread that changed the weights, so the control thread only folds in its setpoint
         base = PlanNet.base(self.model)
         with self._lock:
             self._base = base
@@ -147,6 +147,10 @@ class ModelBasedAgent(Agent):
             a = u0.cpu().numpy().astype(np.float64)  # also waits for a CUDA plan to finish
             self.last_plan_ms = (time.perf_counter() - t0) * 1e3
         return a
+
+    def close(self) -> None:
+        """Stop the planner's worker threads (idle ones also end with the interpreter)."""
+        self.engine.close()
 
     # -- learning -----------------------------------------------------------------------------
     def observe(self, obs, action, reward, next_obs) -> None:

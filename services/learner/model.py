@@ -271,7 +271,7 @@ class RolloutEngine:
         if state_dims is not None:
             dims = torch.as_tensor(list(state_dims), device=dev, dtype=torch.long)
             states = torch.empty(horizon, k, len(state_dims), device=dev)
-        n_blocks = min(self.workers, k)
+        n_blocks = min(self.workers if self._pool is not None else 1, k)
         edges = [k * i // n_blocks for i in range(n_blocks + 1)]
         per_block = max(edges[i + 1] - edges[i] for i in range(n_blocks))
         rows = min(per_block, self.chunk_rows) if self.chunk_rows > 0 else per_block
