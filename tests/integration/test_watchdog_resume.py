@@ -17,7 +17,8 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
     from shared.topics import query_key
 
     procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
-    procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
+    learner = procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"',
+                          name="learner")
     rig = FakeRigProc("--connect", router, name="fake_rig")
     procs.items.append(rig)
     with open_session(connect=[router]) as s:
@@ -70,6 +71,14 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
         ev = json.loads((tmp_path / "w" / "eval.json").read_text())
         assert ev["n_segments"] == 6 and ev["protocol"] == "corners"
         assert time.monotonic() - t_eval < 60
+
+        # SIGTERM: the learner writes its checkpoint and exits cleanly
+        before = status()["step"]
+        learner.signal(15)
+        assert learner.wait(30) == 0, learner.output()
+        meta = json.loads((tmp_path / "w" / "learner" / "learner.json").read_text())
+        assert meta["run_id"] == "w" and meta["algo"] == "pd" and meta["schedule_step"] >= before - 2
+        assert meta["observed"] >= 10 and (tmp_path / "w" / "learner" / "agent.pt").stat().st_size > 0
 
 
 def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_run(router, procs, tmp_path):
