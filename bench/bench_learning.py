@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -62,7 +63,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--profile", default="quick", choices=tuple(PROFILES), help="default sizes (flags override)"
     )
-    a = p.parse_args(argv)
+    # `just bench ARGS` hands the same arguments to every bench: ignore the ones meant for others
+    a, unknown = p.parse_known_args(argv)
+    if unknown:
+        print(f"[bench] ignoring arguments for other benches: {' '.join(unknown)}", file=sys.stderr)
     for key, value in PROFILES[a.profile].items():
         if getattr(a, key) is None:
             setattr(a, key, value)
@@ -243,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         "seeds": a.seeds,
         "out": str(out),
         "wall_s": time.perf_counter() - t0,
+        "load_avg_1m": os.getloadavg()[0],  # timings on a shared machine mean little without it
         "per_algo": aggregate(results),
         "runs": results,
     }
