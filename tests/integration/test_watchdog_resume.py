@@ -126,3 +126,37 @@ def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_ru
     assert len(steps) == len(set(steps)) and max(steps) >= step0 + 9  # no step recorded twice
     events = [json.loads(x)["kind"] for x in (tmp_path / "k" / "events.jsonl").read_text().splitlines()]
     assert "continue" in events and events[-1] == "stop"
+
+
+def test_on_the_lab_rig_evaluation_releases_are_asked_of_the_operator(router, procs, tmp_path):
+    from shared.bus import BusError, Subscriber, open_session, request
+    from shared.topics import query_key
+
+    procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), "--lab", name="supervisor")
+    procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
+    procs.items.append(FakeRigProc("--connect", router, name="fake_rig"))
+    with open_session(connect=[router]) as s:
+        alerts, releases = [], []
+        subs = [Subscriber(s, "alert", "sim", on_msg=alerts.append),
+                Subscriber(s, "release", "sim", on_msg=releases.append)]
+        rep = None
+        deadline = time.monotonic() + 30
+        while rep is None and time.monotonic() < deadline:
+            try:
+                rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "lab", "eval_steps": 2,
+                                                    "overrides": {"task.train_steps": 10}}, timeout_s=2.0)
+            except BusError:
+                time.sleep(0.3)
+        assert rep and rep["ok"], rep
+        deadline = time.monotonic() + 60
+        st = {}
+        while time.monotonic() < deadline:
+            st = request(s, query_key("sim"), {"op": "status"}, timeout_s=3.0)
+            if st["state"] == "stopped":
+                break
+            time.sleep(0.2)
+        for sub in subs:
+            sub.close()
+    assert st["state"] == "stopped" and st["evals_done"] == 1, procs.dump()
+    asks = [a.message for a in alerts if a.source == "supervisor" and "put the puck" in a.message]
+    assert len(asks) == 6 and not releases  # six corners, nothing a sim would honour
