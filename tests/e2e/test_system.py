@@ -198,6 +198,9 @@ def test_full_stack_run_with_fault_eval_and_learner_kill_resume(router, procs, t
         assert any(m.get("fault") == "buckle" for m in metrics)
         meta = json.loads((run_dir / "run.json").read_text())
         assert meta["status"] == "stopped" and meta["algo"] == "mppi"
+        # the sim honoured the evaluation's one release (the grid puts the puck down once, at the centre)
+        sim.stop()
+        assert '"releases": 1' in sim.output(), sim.output()[-2000:]
     finally:
         watch.close()
         session.close()
