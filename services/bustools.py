@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import json
 import signal
-import sys
 import threading
 import time
-from typing import Optional
 
 import typer
 
