@@ -270,7 +270,7 @@ class LearnerConfig(_Section):
     checkpoint_every_steps: PosInt = 1000
     threads: NonNegInt = 0  # torch intra-op threads; 0 leaves torch's default (one per core)
     plan_workers: PosInt = 1  # CPU: threads the planner splits its samples over (>1: each single-threaded)
-    plan_chunk_rows: NonNegInt = 0  # CPU: rows a worker rolls out at a time (0: all of its block)
+    plan_chunk_rows: NonNegInt = 0  # CPU: rows per chunk the workers pull (0: one chunk per worker)
     sac_updates_per_step: PosInt = 1  # SAC gradient steps per environment step
 
 

@@ -21,6 +21,7 @@ and one add per step, on preallocated buffers (see ``PlanNet.rollout``).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -210,8 +211,10 @@ class RolloutEngine:
     out by its own thread with single-threaded kernels (the caller sets
     ``torch.set_num_threads(1)``): on a small CPU shared with a training
     thread this avoids OpenMP's fork/join barriers, which stall badly when
-    one of their threads is descheduled. ``chunk_rows`` caps the rows one
-    block works on at a time so its activations stay in cache.
+    one of their threads is descheduled. The samples are cut into chunks of
+    ``chunk_rows`` rows (0: one chunk per worker) that the workers pull from a
+    shared counter, so a worker that loses its core to another thread does
+    not hold up the plan.
     """
 
     def __init__(self, device: torch.device | str = "cpu", workers: int = 1, chunk_rows: int = 0):
@@ -271,21 +274,23 @@ class RolloutEngine:
         if state_dims is not None:
             dims = torch.as_tensor(list(state_dims), device=dev, dtype=torch.long)
             states = torch.empty(horizon, k, len(state_dims), device=dev)
-        n_blocks = min(self.workers if self._pool is not None else 1, k)
-        edges = [k * i // n_blocks for i in range(n_blocks + 1)]
-        per_block = max(edges[i + 1] - edges[i] for i in range(n_blocks))
-        rows = min(per_block, self.chunk_rows) if self.chunk_rows > 0 else per_block
+        n_workers = min(self.workers if self._pool is not None else 1, k)
+        per_worker = -(-k // n_workers)
+        rows = min(per_worker, self.chunk_rows) if self.chunk_rows > 0 else per_worker
+        chunks = [(c0, min(c0 + rows, k)) for c0 in range(0, k, rows)]
+        # workers pull chunks from a shared counter: when the training thread takes a core
+        # from one worker, the other rolls out more of the chunks instead of waiting for it
+        counter = itertools.count()
 
-        def block(worker: int, k0: int, k1: int) -> None:
+        def work(worker: int) -> None:
             with torch.inference_mode():
                 buf = self._buffers(worker, rows, net.hidden)
-                for c0 in range(k0, k1, rows):
-                    c1 = min(c0 + rows, k1)
-                    self._rollout_rows(net, buf, x0, u_t, c0, c1, score, states, dims)
+                while (i := next(counter)) < len(chunks):
+                    self._rollout_rows(net, buf, x0, u_t, *chunks[i], score, states, dims)
 
-        futures = [self._pool.submit(block, w, edges[w], edges[w + 1]) for w in range(1, n_blocks)]
+        futures = [self._pool.submit(work, w) for w in range(1, n_workers)]
         try:
-            block(0, edges[0], edges[1])
+            work(0)
         finally:
             for f in futures:
                 f.result()
