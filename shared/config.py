@@ -271,6 +271,7 @@ class LearnerConfig(_Section):
     threads: NonNegInt = 0  # torch intra-op threads; 0 leaves torch's default (one per core)
     plan_workers: PosInt = 1  # CPU: threads the planner splits its samples over (>1: each single-threaded)
     plan_chunk_rows: NonNegInt = 0  # CPU: rows per chunk the workers pull (0: one chunk per worker)
+    train_nice: Annotated[int, Meta(ge=0, le=19)] = 0  # niceness of a training thread apart from the planner's (Linux)
     sac_updates_per_step: PosInt = 1  # SAC gradient steps per environment step
 
 

@@ -16,6 +16,7 @@ Bad input: an observation, action or reward with a NaN/inf raises
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any
@@ -111,6 +112,8 @@ class ModelBasedAgent(Agent):
         self._base: PlanNet = PlanNet.base(self.model)
         self.updates_done = 0  # gradient steps
         self.steps_observed = 0
+        self._act_thread: int | None = None
+        self._niced: set[int] = set()
         self.last_plan_ms = 0.0
 
     # -- planning -----------------------------------------------------------------------------
@@ -140,6 +143,7 @@ class ModelBasedAgent(Agent):
         if alpha is not None and not (np.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha must be finite and >= 0, got {alpha}")
         a_eff = (self.cfg.alpha if alpha is None else float(alpha)) if (self.entropy and explore) else 0.0
+        self._act_thread = threading.get_ident()
         with self._act_lock:
             t0 = time.perf_counter()
             self._plan_net(o)
@@ -160,7 +164,24 @@ class ModelBasedAgent(Agent):
     def ready(self) -> bool:
         return len(self.buffer) >= max(self.cfg.batch_size, self.cfg.learning_starts)
 
+    def _lower_training_priority(self) -> None:
+        # A training thread beside the control thread competes with the planner's workers for
+        # the cores; niced, it trains in the slack and the plan's tail latency stays put
+        # (bench: p99 65 → 52 ms at K = 768 on 2 cores). Never the thread that plans.
+        me = threading.get_ident()
+        if self.cfg.train_nice <= 0 or self._act_thread in (None, me) or me in self._niced:
+            return
+        self._niced.add(me)
+        if not hasattr(os, "setpriority"):
+            return
+        try:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + self.cfg.train_nice)
+        except OSError:
+            pass  # not permitted here: train at the normal priority
+
     def update(self) -> dict[str, float]:
+        self._lower_training_priority()
         if not self.ready():
             return {}
         norm = self.buffer.normaliser()

@@ -229,12 +229,14 @@ def max_realtime_samples(
 
     lo, hi = 0, None
     k = k_min
-    while k <= k_max:
-        if ok(k):
-            lo, k = k, k * 2
-        else:
+    while True:
+        if not ok(k):
             hi = k
             break
+        lo = k
+        if k >= k_max:
+            break
+        k = min(k * 2, k_max)  # doubling, ending on k_max itself
     while not lo and hi is not None and hi // 2 >= 16:  # even k_min fails: go down
         k = hi // 2
         if ok(k):

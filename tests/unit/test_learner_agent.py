@@ -1,5 +1,7 @@
 """The agents behind the Agent interface: acting, learning, bad input, checkpoints."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -189,3 +191,27 @@ def test_a_non_finite_loss_is_skipped_not_learned(monkeypatch):
     after = agent.model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before if "mean" not in k and "std" not in k)
     assert np.all(np.isfinite(agent.act(START)))
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="thread niceness is Linux-only")
+def test_a_separate_training_thread_is_niced_and_the_planning_thread_is_not():
+    import threading
+
+    agent = make_agent(cfg_for("mppi", **{"learner.train_nice": 5}))
+    me = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, me)
+    agent.act(START)
+    agent.update()  # the planning thread itself: left alone
+    assert os.getpriority(os.PRIO_PROCESS, me) == before
+    seen = {}
+
+    def trainer():
+        tid = threading.get_native_id()
+        start = os.getpriority(os.PRIO_PROCESS, tid)
+        agent.update()
+        seen["delta"] = os.getpriority(os.PRIO_PROCESS, tid) - start
+
+    th = threading.Thread(target=trainer)
+    th.start()
+    th.join(timeout=30)
+    assert seen["delta"] in (5, 19 - before)  # capped at 19

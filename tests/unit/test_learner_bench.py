@@ -65,17 +65,17 @@ def test_bench_planner_realtime_search_reports_k_max():
             "--k-min",
             "32",
             "--k-max",
-            "64",
+            "96",
             "--set",
             "learner.model_hidden=[16, 16]",
             "--set",
             "learner.updates_per_step=1",
         ],
     )
-    # a 2 s period is generous for tiny nets, so the search must pass its first sizes
+    # a 2 s period is generous for tiny nets: every size passes, doubling ends on k_max itself
     assert res.exit_code == 0, res.output
     rt = json.loads(res.output)["realtime"]
-    assert rt["k_max"] == 64 and [t["samples"] for t in rt["tried"]] == [32, 64]
+    assert rt["k_max"] == 96 and [t["samples"] for t in rt["tried"]] == [32, 64, 96]
 
 
 def test_bench_planner_bad_input_is_one_clear_line():
