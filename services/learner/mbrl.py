@@ -167,7 +167,8 @@ class ModelBasedAgent(Agent):
     def _lower_training_priority(self) -> None:
         # A training thread beside the control thread competes with the planner's workers for
         # the cores; niced, it trains in the slack and the plan's tail latency stays put
-        # (bench: p99 65 → 52 ms at K = 768 on 2 cores). Never the thread that plans.
+        # (bench, 2 cores: p99 65 → 52 ms at K = 768), but any other busy process then starves
+        # it, so it is opt-in (learner.train_nice). Never the thread that plans.
         me = threading.get_ident()
         if self.cfg.train_nice <= 0 or self._act_thread in (None, me) or me in self._niced:
             return
