@@ -1,28 +1,25 @@
 """Looking at the bus, as `ros2 topic list/echo/hz/pub` do, and the router.
 
-    softstewart router  [--listen tcp/0.0.0.0:7447]
-    softstewart topics
-    softstewart echo NAME [--count N]
-    softstewart hz NAME [--seconds S] [--json]
-    softstewart pub NAME JSON [--rate HZ] [--count N]
+softstewart router  [--listen tcp/0.0.0.0:7447]
+softstewart topics
+softstewart echo NAME [--count N]
+softstewart hz NAME [--seconds S] [--json]
+softstewart pub NAME JSON [--rate HZ] [--count N]
 """
 
 from __future__ import annotations
 
 import json
-import signal
 import threading
 import time
 
 import typer
 
+from services.cliutil import fail as _fail
+from services.cliutil import stop_on_signals as wait_for_signal
+
 CONNECT_HELP = "zenoh endpoint(s) of the router to connect to (repeatable), e.g. tcp/HOST:7447"
 RIG_HELP = "rig namespace of the key expressions (softstewart/<rig>/...)"
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
 
 
 def _session(connect: list[str]):
@@ -43,20 +40,12 @@ def _topic(name: str):
         _fail(str(e.args[0]))
 
 
-def wait_for_signal(stop: threading.Event) -> None:
-    """Set ``stop`` on SIGINT/SIGTERM (main thread only)."""
-
-    def handler(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
-
 def register(app: typer.Typer) -> None:
     @app.command()
     def router(
-        listen: list[str] = typer.Option(["tcp/127.0.0.1:7447"], help="endpoint(s) to listen on (repeatable)"),
+        listen: list[str] = typer.Option(
+            ["tcp/127.0.0.1:7447"], help="endpoint(s) to listen on (repeatable)"
+        ),
         connect: list[str] = typer.Option([], help="other routers to connect to (repeatable)"),
     ):
         """Run the Zenoh router every other process connects to (a Python session in router mode)."""
@@ -84,7 +73,12 @@ def register(app: typer.Typer) -> None:
         rows = {}
         for t in TOPICS.values():
             fields = {f.name: _type_name(f.type) for f in msgspec.structs.fields(t.type)}
-            rows[t.name] = {"key": f"softstewart/<rig>/{t.suffix}", "type": t.type.__name__, "doc": t.doc, "fields": fields}
+            rows[t.name] = {
+                "key": f"softstewart/<rig>/{t.suffix}",
+                "type": t.type.__name__,
+                "doc": t.doc,
+                "fields": fields,
+            }
         if json_out:
             typer.echo(json.dumps(rows))
             return
@@ -150,12 +144,14 @@ def register(app: typer.Typer) -> None:
         n = len(stamps)
         rate = (n - 1) / (stamps[-1] - stamps[0]) if n >= 2 and stamps[-1] > stamps[0] else 0.0
         out = {"topic": name, "hz": round(rate, 3), "count": n, "dropped": sub.dropped}
-        typer.echo(json.dumps(out) if json_out else f"{name}: {rate:.2f} Hz over {n} messages ({seconds:.1f} s)")
+        typer.echo(
+            json.dumps(out) if json_out else f"{name}: {rate:.2f} Hz over {n} messages ({seconds:.1f} s)"
+        )
 
     @app.command()
     def pub(
         name: str = typer.Argument(..., help="topic name"),
-        message: str = typer.Argument(..., help='message as JSON, e.g. \'{"action": [0.2, 0.0]}\''),
+        message: str = typer.Argument(..., help="message as JSON, e.g. '{\"action\": [0.2, 0.0]}'"),
         rate: float = typer.Option(0.0, help="repeat at this rate (Hz); 0: once"),
         count: int = typer.Option(1, help="number of messages (with --rate; 0: until Ctrl-C)"),
         connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], help=CONNECT_HELP),

@@ -21,6 +21,17 @@ def fail(msg: str, code: int = 2):
     raise typer.Exit(code)
 
 
+def stop_on_signals(stop) -> None:
+    """Set the ``threading.Event`` ``stop`` on SIGINT and SIGTERM (call from the main thread)."""
+    import signal
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def parse_sets(sets: list[str] | None) -> dict[str, Any]:
     """``["a.b=3", "c=x"]`` → ``{"a.b": 3, "c": "x"}`` (values parsed as TOML, else kept as strings)."""
     out: dict[str, Any] = {}

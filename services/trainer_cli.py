@@ -15,13 +15,10 @@ from typing import Optional
 
 import typer
 
+from services.cliutil import fail as _fail
+
 ALGOS = ("mppi", "maxdiff", "sac", "pd")
 TASKS = ("center", "arbitrary")
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
 
 
 def resolve_config(

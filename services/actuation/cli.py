@@ -11,12 +11,10 @@ from typing import Optional
 
 import typer
 
+from services.cliutil import fail as _fail
+from services.cliutil import stop_on_signals as _signals
+
 CONNECT_HELP = "zenoh endpoint(s) of the router (repeatable); default: the config's bus.connect"
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
 
 
 def _config(config: Optional[str], preset: str):
@@ -26,16 +24,6 @@ def _config(config: Optional[str], preset: str):
         return load_config(preset, config)
     except ConfigError as e:
         _fail(str(e))
-
-
-def _signals(stop: threading.Event) -> None:
-    import signal
-
-    def handler(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def register(app: typer.Typer) -> None:

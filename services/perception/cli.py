@@ -13,10 +13,7 @@ from typing import Optional
 
 import typer
 
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
+from services.cliutil import fail as _fail
 
 
 def register(app: typer.Typer) -> None:

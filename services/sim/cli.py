@@ -12,6 +12,8 @@ from pathlib import Path
 
 import typer
 
+from services.cliutil import fail as _fail
+
 sim_app = typer.Typer(
     name="sim",
     help="The simulated rig: run a controller against the physics, serve it as a fake rig.",
@@ -19,11 +21,6 @@ sim_app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
 
 
 @sim_app.command(

@@ -329,15 +329,11 @@ def add_serve_command(sim_app) -> None:
     ):
         """Run the simulated rig in real time: emulated servos on a pty, camera frames, truth and clock."""
         import json
-        import signal
 
+        from services.cliutil import fail, stop_on_signals
         from services.sim.dynamixel_emu import PtyLinkError
         from shared.bus import BusError
         from shared.config import ConfigError, load_config
-
-        def fail(msg: str) -> None:
-            typer.echo(f"error: {msg}", err=True)
-            raise typer.Exit(2)
 
         logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="sim: %(message)s")
         try:
@@ -345,12 +341,7 @@ def add_serve_command(sim_app) -> None:
         except ConfigError as e:
             fail(str(e))
         stop = threading.Event()
-
-        def handler(signum, frame):
-            stop.set()
-
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
+        stop_on_signals(stop)
         try:
             counters = serve(
                 cfg,
