@@ -98,7 +98,7 @@ class RewardConfig(_Section):
     c: float = 50.0
     pos_scale: PosFloat = 5.0  # Eq. 2's factor 5: metres → ~[-1.2, 1.2]
     vel_scale: PosFloat = 5.0  # same normalisation for velocities (m/s → ~[-2, 2])
-    eps: PosFloat = 0.1  # added to |Δx|+|Δy| (normalised) in Eq. 4: 0.1 ≈ 2 cm L1 distance
+    eps: PosFloat = 0.5  # added to |Δx|+|Δy| (normalised) in Eq. 4: 0.5 ≈ 10 cm L1 distance (see shared/reward.py)
 
 
 class TaskConfig(_Section):

@@ -9,9 +9,17 @@ and m/s, normalised to approximately [-2, 2]"): every distance is multiplied by
     V = −d̃²·(ṽ·Δ̃)²   if ṽ·Δ̃ < 0 (moving away), else 0   (Eq. 3), d̃ = ‖Δ̃‖
     A = −(Φ² + Θ²) / (|Δ̃x| + |Δ̃y| + ε)                 (Eq. 4)
 
-Δ points from the puck to the setpoint. ε (default 0.1 in normalised units,
-i.e. an L1 distance of 2 cm) keeps A finite at the setpoint. Φ, Θ are the
-agent's actions in [-1, 1]. Works elementwise on numpy arrays (batched) too.
+Δ points from the puck to the setpoint. Φ, Θ are the agent's actions in
+[-1, 1]. Works elementwise on numpy arrays (batched) too.
+
+ε keeps A finite at the setpoint; its size decides how A weighs against P near
+the setpoint. Default 0.5 in normalised units (an L1 distance of 10 cm): a
+full-scale action at the setpoint then costs at most c·2/ε = 200, the same order
+as the position term across the plate (a·P ≈ −275 at a corner). With a small ε
+(0.1 was tried) the action cost near the setpoint dwarfs the position cost of a
+few centimetres, and NN-MPPI learned to leave the puck resting in the static
+friction dead zone ~3 cm off the setpoint rather than pay for the tilt that
+moves it (sim, 10,000 steps: 5.2 cm evaluation error).
 """
 
 from __future__ import annotations

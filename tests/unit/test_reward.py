@@ -8,7 +8,7 @@ import pytest
 from shared.config import RewardConfig
 from shared.reward import reward, reward_from_obs, reward_terms
 
-CFG = RewardConfig()  # a=250, b=24, c=50, scales 5, eps 0.1
+CFG = RewardConfig()  # a=250, b=24, c=50, scales 5, eps 0.5
 
 
 def test_at_the_setpoint_at_rest_with_no_action_the_reward_is_zero():
@@ -31,9 +31,9 @@ def test_velocity_term_penalises_moving_away_only():
 
 
 def test_action_term_by_hand_with_epsilon():
-    # Δ̃ = (−0.2, −0.15): |Δ̃x| + |Δ̃y| + ε = 0.45; A = −(0.25 + 0.04)/0.45
+    # Δ̃ = (−0.2, −0.15): |Δ̃x| + |Δ̃y| + ε = 0.35 + 0.5; A = −(0.25 + 0.04)/0.85
     _, _, A = reward_terms((0.04, 0.03), (0, 0), (0, 0), (0.5, -0.2))
-    assert A == pytest.approx(-0.29 / 0.45)
+    assert A == pytest.approx(-0.29 / 0.85)
     # at the setpoint only ε is left: finite, and larger actions cost more
     _, _, A0 = reward_terms((0, 0), (0, 0), (0, 0), (0.5, 0))
     assert A0 == pytest.approx(-0.25 / CFG.eps)
@@ -41,7 +41,7 @@ def test_action_term_by_hand_with_epsilon():
 
 def test_full_reward_by_hand():
     r = reward((0.04, 0.0), (0.1, 0.0), (0.0, 0.0), (0.3, 0.4))
-    P, V, A = -0.04, -(0.04 * 0.01), -(0.09 + 0.16) / (0.2 + 0.1)
+    P, V, A = -0.04, -(0.04 * 0.01), -(0.09 + 0.16) / (0.2 + 0.5)
     assert r == pytest.approx(250 * P + 24 * V + 50 * A)
 
 
