@@ -112,7 +112,17 @@ class PDController(Agent):
         return np.clip(np.array([roll, pitch]) / g.tilt_max_rad, -1.0, 1.0)
 
     def state_dict(self) -> dict:
-        return {"integral": self.integral.tolist(), "gains": dict(self.gains.__dict__), "dt_s": self.dt_s}
+        # the last observation and setpoint too, so a resumed run's first action equals the uninterrupted one's
+        return {
+            "integral": self.integral.tolist(),
+            "prev_xy": None if self._prev_xy is None else self._prev_xy.tolist(),
+            "prev_sp": None if self._prev_sp is None else self._prev_sp.tolist(),
+            "gains": dict(self.gains.__dict__),
+            "dt_s": self.dt_s,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.integral = np.asarray(state.get("integral", [0.0, 0.0]), float)
+        prev_xy, prev_sp = state.get("prev_xy"), state.get("prev_sp")
+        self._prev_xy = None if prev_xy is None else np.asarray(prev_xy, float)
+        self._prev_sp = None if prev_sp is None else np.asarray(prev_sp, float)

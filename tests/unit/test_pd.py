@@ -58,3 +58,15 @@ def test_balances_at_the_centre_from_a_corner(corner):
 def test_balances_off_centre_from_a_corner(corner):
     mean_err, _ = _balance((0.08, -0.05), corner)
     assert mean_err < 0.025  # the acceptance figure
+
+
+def test_checkpointed_pd_acts_exactly_like_the_uninterrupted_one(tmp_path):
+    a, b = PDController(), PDController()
+    rng = np.random.default_rng(3)
+    obs = [np.r_[rng.uniform(-0.1, 0.1, 2), rng.normal(0, 0.05, 2), np.zeros(3), 0.02, -0.01] for _ in range(6)]
+    for o in obs[:3]:
+        a.act(o)
+    a.save(tmp_path / "pd.pt")
+    b.load(tmp_path / "pd.pt")
+    for o in obs[3:]:
+        assert np.array_equal(a.act(o), b.act(o))
