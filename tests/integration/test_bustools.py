@@ -11,7 +11,11 @@ from tests.procs import REPO
 
 def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 
@@ -25,23 +29,30 @@ def test_topics_lists_every_schema_with_fields():
 
 
 def test_pub_echo_and_hz_round_trip(router, procs):
-    echo = procs.start("echo", "command", "--count", "3", "--timeout", "20", "--connect", router, name="echo")
-    import time
-
-    time.sleep(1.5)
-    pub = cli("pub", "command", '{"action": [0.25, -0.5]}', "--rate", "20", "--count", "40", "--connect", router)
-    assert pub.returncode == 0, pub.stderr
-    assert echo.wait(20) == 0, echo.output()
-    lines = [json.loads(x) for x in echo.output().splitlines() if x.startswith("{")]
+    # a publisher streams at 20 Hz; echo and hz join it whenever their subscriptions are up (no sleeps to tune)
+    stream = procs.start(
+        "pub",
+        "command",
+        '{"action": [0.25, -0.5]}',
+        "--rate",
+        "20",
+        "--count",
+        "0",
+        "--connect",
+        router,
+        name="stream",
+    )
+    echo = cli("echo", "command", "--count", "3", "--timeout", "30", "--connect", router, timeout=40)
+    assert echo.returncode == 0, echo.stderr + stream.output()
+    lines = [json.loads(x) for x in echo.stdout.splitlines() if x.startswith("{")]
     assert len(lines) == 3
     assert lines[0]["action"] == [0.25, -0.5] and lines[0]["seq"] >= 1 and lines[0]["stamp_ns"] > 0
+    assert lines[0]["seq"] < lines[1]["seq"] < lines[2]["seq"]
 
-    hz = procs.start("hz", "command", "--seconds", "3", "--json", "--connect", router, name="hz")
-    time.sleep(1.0)
-    pub = cli("pub", "command", '{"action": [0.1, 0.1]}', "--rate", "20", "--count", "60", "--connect", router)
-    assert pub.returncode == 0, pub.stderr
-    assert hz.wait(20) == 0, hz.output()
-    res = json.loads([x for x in hz.output().splitlines() if x.startswith("{")][-1])
+    hz = cli("hz", "command", "--seconds", "3", "--json", "--connect", router, timeout=40)
+    stream.stop()
+    assert hz.returncode == 0, hz.stderr
+    res = json.loads([x for x in hz.stdout.splitlines() if x.startswith("{")][-1])
     assert res["topic"] == "command" and res["count"] >= 20
     assert 12 < res["hz"] < 28
 
