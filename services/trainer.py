@@ -520,7 +520,7 @@ class Trainer:
             prog(done, float(np.mean(err)) * 100 if err else 0.0, force=True)
         finally:
             prog.close()
-        result = evaluation.summarise(paths, segs)
+        result = evaluation.summarise(paths, segs, evaluation.settled_steps(self.cfg))
         result["protocol"] = self.cfg.task.eval_protocol
         result["steps_per_setpoint"] = segs[0].steps
         result["skip_steps"] = segs[0].skip_steps
@@ -569,6 +569,7 @@ class Trainer:
                 "arc_length_m": ev["arc_length_m"],
                 "n_segments": ev["n_segments"],
                 "steps_per_setpoint": ev["steps_per_setpoint"],
+                **{k: v for k, v in ev.items() if k.startswith("settled_")},
             },
             "plan_ms_p50": float(np.percentile(pm, 50)) if pm.size else 0.0,
             "plan_ms_p99": float(np.percentile(pm, 99)) if pm.size else 0.0,

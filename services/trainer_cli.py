@@ -132,11 +132,17 @@ def _resume_config(
 
 def _human(summary: dict) -> str:
     ev = summary["eval"]
+    settled = ""
+    if "settled_mean_error_m" in ev:
+        settled = (
+            f"settled (last {ev['settled_s_steps']} steps) {100 * ev['settled_mean_error_m']:.2f} "
+            f"± {100 * ev['settled_std_error_m']:.2f} cm; "
+        )
     return (
         f"{summary['algo']}/{summary['task']} seed {summary['seed']}: {summary['steps']} steps, "
         f"eval ({ev['protocol']}, {ev['n_segments']} setpoints) mean error {100 * ev['mean_error_m']:.2f} "
         f"± {100 * ev['std_error_m']:.2f} cm, MSE {ev['mse_m2']:.2e} m², arc {ev['arc_length_m']:.3f} m; "
-        f"plan p50 {summary['plan_ms_p50']:.1f} ms p99 {summary['plan_ms_p99']:.1f} ms; "
+        f"{settled}plan p50 {summary['plan_ms_p50']:.1f} ms p99 {summary['plan_ms_p99']:.1f} ms; "
         f"{summary['wall_s']:.1f} s\nrun directory: {summary['run_dir']}"
     )
 

@@ -113,6 +113,7 @@ class TaskConfig(_Section):
     curriculum_radius_m: PosFloat = 0.18  # R: setpoints stay this far from the centre (walls minus puck)
     eval_steps_per_setpoint: PosInt = 300
     eval_skip_s: NonNegFloat = 0.0  # omitted from evaluation metrics at the start of each setpoint
+    eval_settled_s: NonNegFloat = 10.0  # also report "settled" metrics over the last this-many seconds of each setpoint (paper Fig. 9: "the last 10 seconds of stabilization"); 0: off
     eval_protocol: Literal["corners", "grid"] = "corners"
     eval_grid_points: PosInt = 98
     eval_wall_margin_m: NonNegFloat = 0.005  # evaluation points keep this clear of the wall (beyond the puck radius)

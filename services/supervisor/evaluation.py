@@ -216,8 +216,20 @@ def segment_metrics(path_xy: np.ndarray, setpoint_xy_m, skip: int = 0) -> dict[s
     }
 
 
-def summarise(paths: list[np.ndarray], segments: list[Segment]) -> dict:
-    """Per-segment metrics and the pooled overall figures."""
+def settled_steps(cfg: Config) -> int:
+    """Steps at the end of each setpoint scored by the "settled" metrics (0: none)."""
+    return int(round(cfg.task.eval_settled_s * cfg.task.control_hz))
+
+
+def summarise(paths: list[np.ndarray], segments: list[Segment], settled: int = 0) -> dict:
+    """Per-segment metrics and the pooled overall figures.
+
+    The headline figures score every step after ``skip_steps`` (for the centre
+    protocol: the whole trip from the corner). With ``settled`` > 0 they are
+    also given over only the last ``settled`` steps of each segment
+    (``settled_*``), as the paper scores its fault comparison ("the last 10
+    seconds of stabilization"): how well the puck is held once it got there.
+    """
     if len(paths) != len(segments) or not segments:
         raise ValueError("evaluation: one path per segment is needed")
     per = []
@@ -229,7 +241,7 @@ def summarise(paths: list[np.ndarray], segments: list[Segment]) -> dict:
         p = np.asarray(path, float)[1 + seg.skip_steps :]
         errs.append(np.linalg.norm(p - np.asarray(seg.setpoint_xy_m), axis=1))
     e = np.concatenate(errs)
-    return {
+    out = {
         "mse_m2": float(np.mean(e**2)),
         "mean_error_m": float(np.mean(e)),
         "std_error_m": float(np.std(e)),
@@ -238,3 +250,12 @@ def summarise(paths: list[np.ndarray], segments: list[Segment]) -> dict:
         "n_segments": len(per),
         "segments": per,
     }
+    if settled > 0:
+        tail = np.concatenate([x[-settled:] for x in errs])
+        out.update(
+            settled_s_steps=int(settled),
+            settled_mean_error_m=float(np.mean(tail)),
+            settled_std_error_m=float(np.std(tail)),
+            settled_mse_m2=float(np.mean(tail**2)),
+        )
+    return out

@@ -344,7 +344,7 @@ class Lifecycle:
                 segs.append(seg)
         if not segs:
             return {"n_segments": 0, "segments": [], "error": "no valid puck positions during evaluation"}
-        out = evaluation.summarise(paths, segs)
+        out = evaluation.summarise(paths, segs, evaluation.settled_steps(self.cfg))
         out["steps_per_setpoint"] = segs[0].steps
         out["skip_steps"] = segs[0].skip_steps
         out["traj"] = {

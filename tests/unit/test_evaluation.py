@@ -126,3 +126,16 @@ def test_bad_paths_are_refused():
         ev.segment_metrics(np.array([[0.0, 0.0], [np.nan, 0.0]]), (0, 0))
     with pytest.raises(ValueError, match="leaves none"):
         ev.segment_metrics(np.zeros((5, 2)), (0, 0), skip=4)
+
+
+def test_settled_metrics_score_only_the_end_of_each_setpoint():
+    # the puck arrives from 10 cm away in 10 steps, then sits 1 cm off for 10 steps
+    approach = [[0.1 - 0.009 * k, 0.0] for k in range(11)]
+    hold = [[0.01, 0.0]] * 10
+    p = np.array(approach + hold)
+    segs = [ev.Segment((0.0, 0.0), 20, 0, None)]
+    s = ev.summarise([p], segs, settled=10)
+    assert s["settled_mean_error_m"] == pytest.approx(0.01)
+    assert s["settled_std_error_m"] == pytest.approx(0.0, abs=1e-12)
+    assert s["mean_error_m"] > 0.03  # the headline figure still counts the approach
+    assert "settled_mean_error_m" not in ev.summarise([p], segs)
