@@ -40,7 +40,9 @@ class Proc:
     def __init__(self, *args: str, env: dict | None = None, name: str | None = None):
         self.args = [sys.executable, "-m", "services.cli", *args]
         self.name = name or args[0]
-        self.log = tempfile.NamedTemporaryFile(prefix=f"softstewart-{self.name}-", suffix=".log", delete=False)
+        self.log = tempfile.NamedTemporaryFile(
+            prefix=f"softstewart-{self.name}-", suffix=".log", delete=False
+        )
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.p = subprocess.Popen(
             self.args,
@@ -111,3 +113,15 @@ class Procs:
 
     def dump(self) -> str:
         return "\n".join(f"===== {p!r} rc={p.p.returncode}\n{p.output()[-4000:]}" for p in self.items)
+
+
+def run_cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    """Run `softstewart ARGS...` to completion (captured text output), with a deadline."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )

@@ -4,7 +4,6 @@ and `softstewart train` / `softstewart report` end to end as subprocesses on the
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -16,9 +15,7 @@ import pytest
 from services.learner.agent import Agent
 from services.trainer import Interrupted, Trainer, TrainError, checkpoint_dirs, latest_checkpoint
 from shared.config import load_config, replace
-
-REPO = Path(__file__).resolve().parents[2]
-
+from tests.procs import REPO, run_cli
 
 # -- a tiny rig and agent, enough to exercise the trainer's bookkeeping -----------------------
 
@@ -269,15 +266,7 @@ def test_arbitrary_task_moves_the_setpoint_every_900_steps(tmp_path):
 
 
 def _cli(*args, timeout=240):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
+    return run_cli(*args, timeout=timeout)
 
 
 def _need_sim():

@@ -3,20 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
-from tests.procs import REPO
+from tests.procs import run_cli
 
 
-def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def cli(*args: str, timeout: float = 30.0):
+    return run_cli(*args, timeout=timeout)
 
 
 def test_topics_lists_every_schema_with_fields():

@@ -3,28 +3,20 @@
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from tests.procs import REPO
+from tests.procs import run_cli
 
 DEG = np.pi / 180
 FPS = 60.0
 
 
-def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def cli(*args: str, timeout: float = 60.0):
+    return run_cli(*args, timeout=timeout)
 
 
 class FramePublisher(threading.Thread):

@@ -3,20 +3,17 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import pytest
 
-from tests.procs import REPO, free_port
+from tests.procs import free_port, run_cli
 
 pytestmark = [pytest.mark.timeout(120)]
 
 
 def cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+    return run_cli(*args, timeout=timeout)
 
 
 @pytest.mark.parametrize(
