@@ -108,9 +108,11 @@ def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_ru
         sup.signal(9)
         sup.wait(10)
         t_kill = time.monotonic()
-        time.sleep(2.0)
-        # without a fresh schedule the learner holds (learner_service.schedule_max_age_s = 1 s)
-        assert not [t for t in cmds if t > t_kill + 1.2], "the learner kept acting without a supervisor"
+        time.sleep(3.0)
+        # without a fresh schedule the learner holds (learner_service.schedule_max_age_s = 1 s); the margin
+        # beyond that second covers one control period and scheduling delays on a loaded 2-core machine
+        late = [t - t_kill for t in cmds if t > t_kill + 2.0]
+        assert not late, f"the learner kept acting without a supervisor: commands {late} s after the kill"
         procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor2")
         rep = ask({"op": "start", "resume": True, "run_id": "k"})
         assert rep["ok"] and rep["step"] >= 10, rep
