@@ -138,19 +138,7 @@ class Renderer:
         shade = 1.0 - 0.12 * ((px + 0.1) ** 2 + (py - 0.1) ** 2) / (s * s)
         tex *= shade
         # the tag (after shading: printed tags are matte and strongly contrasting)
-        cells_px = max(2, int(round(cam.top_tag_size_m / 8 * k)))
-        timg = tag_image(cam.top_tag_id, cells_px).astype(np.float32)
-        timg = 25.0 + timg * (225.0 - 25.0) / 255.0
-        # scale to the exact physical size
-        size_px = cam.top_tag_size_m * 10 / 8 * k
-        c = to_px(np.array([tx, ty]))
-        A = np.array(
-            [
-                [size_px / timg.shape[1], 0, c[0] - size_px / 2],
-                [0, size_px / timg.shape[0], c[1] - size_px / 2],
-            ]
-        )
-        cv2.warpAffine(timg, A, (tw, th), dst=tex, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_TRANSPARENT)
+        _paste_tag(tex, cam.top_tag_id, cam.top_tag_size_m, to_px(np.array([tx, ty])), k, white=225.0)
         self.top_tex = np.clip(tex, 0, 255).astype(np.uint8)
         self._tex_k = k
 
@@ -180,18 +168,7 @@ class Renderer:
             [[bx - pad, by - pad], [bx + pad, by - pad], [bx + pad, by + pad], [bx - pad, by + pad]]
         )
         cv2.fillPoly(tex, [np.round(to_px(card) * 16).astype(np.int32)], 200.0, cv2.LINE_AA, 4)
-        cells_px = max(2, int(round(cam.base_tag_size_m / 8 * k)))
-        timg = tag_image(cam.base_tag_id, cells_px).astype(np.float32)
-        timg = 25.0 + timg * (215.0 - 25.0) / 255.0
-        size_px = cam.base_tag_size_m * 10 / 8 * k
-        c = to_px(np.array([bx, by]))
-        A = np.array(
-            [
-                [size_px / timg.shape[1], 0, c[0] - size_px / 2],
-                [0, size_px / timg.shape[0], c[1] - size_px / 2],
-            ]
-        )
-        cv2.warpAffine(timg, A, (tw, th), dst=tex, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_TRANSPARENT)
+        _paste_tag(tex, cam.base_tag_id, cam.base_tag_size_m, to_px(np.array([bx, by])), k, white=215.0)
         tex = np.clip(tex, 0, 255).astype(np.uint8)
         # texture pixel → base plane (z = 0) → image
         A_tex = np.array([[1 / k, 0, x0], [0, -1 / k, y1], [0, 0, 1]])
@@ -314,3 +291,25 @@ def render(truth_like, cfg: Config) -> np.ndarray:
     if xyz is None and getattr(truth_like, "plate_z_m", None) is not None:
         xyz = (0.0, 0.0, float(truth_like.plate_z_m))
     return r.render(truth_like.plate_rpy_rad, truth_like.puck_xy_m, xyz)
+
+
+def _paste_tag(
+    tex: np.ndarray, tag_id: int, edge_m: float, centre_px: np.ndarray, px_per_m: float, white: float
+) -> None:
+    """Draw tag ``tag_id`` (black edge ``edge_m``, with its white border) centred at ``centre_px`` into ``tex``.
+
+    Grey levels 25 (black) to ``white``: printed tags are matte and strongly contrasting.
+    The tag image has 10 cells across (8 of black edge plus the quiet zone), scaled to the exact physical size.
+    """
+    cells_px = max(2, int(round(edge_m / 8 * px_per_m)))
+    timg = tag_image(tag_id, cells_px).astype(np.float32)
+    timg = 25.0 + timg * (white - 25.0) / 255.0
+    size_px = edge_m * 10 / 8 * px_per_m
+    A = np.array(
+        [
+            [size_px / timg.shape[1], 0, centre_px[0] - size_px / 2],
+            [0, size_px / timg.shape[0], centre_px[1] - size_px / 2],
+        ]
+    )
+    th, tw = tex.shape
+    cv2.warpAffine(timg, A, (tw, th), dst=tex, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_TRANSPARENT)
