@@ -44,26 +44,19 @@ def resolve_config(
         raise TrainError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
     if task is not None and task not in TASKS:
         raise TrainError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-    over: dict = {}
-    if algo is not None:
-        over["learner.algo"] = algo
-    if steps is not None:
-        over["task.train_steps"] = steps
-    if seed is not None:
-        over["learner.seed"] = seed
-        over["sim.seed"] = seed
-    if samples is not None:
-        over["learner.samples"] = samples
-    if horizon is not None:
-        over["learner.horizon"] = horizon
-    if device is not None:
-        over["learner.device"] = device
-    if threads is not None:
-        over["learner.threads"] = threads
-    if fault_at is not None:
-        over["supervisor.fault_at_step"] = fault_at
-    if fault_kind is not None:
-        over["supervisor.fault_kind"] = fault_kind
+    # each command-line option given → the config key(s) it overrides
+    options = {
+        ("learner.algo",): algo,
+        ("task.train_steps",): steps,
+        ("learner.seed", "sim.seed"): seed,
+        ("learner.samples",): samples,
+        ("learner.horizon",): horizon,
+        ("learner.device",): device,
+        ("learner.threads",): threads,
+        ("supervisor.fault_at_step",): fault_at,
+        ("supervisor.fault_kind",): fault_kind,
+    }
+    over = {key: value for keys, value in options.items() if value is not None for key in keys}
     try:
         cfg = load_config(preset or task or "center", config_file, over)
         if steps is not None and cfg.task.curriculum_steps > 0 and not _sets_curriculum(config_file):
