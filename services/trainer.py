@@ -446,6 +446,9 @@ class Trainer:
                     "alpha": round(plan.alpha, 6),
                     "plan_ms": round(plan_ms, 3),
                 }
+                ess = getattr(self.agent, "last_effective_samples", None)
+                if ess is not None:
+                    line["effective_samples"] = round(float(ess), 2)
                 if losses:
                     line["losses"] = {k: round(float(v), 6) for k, v in losses.items()}
                 if plan.fault is not None:

@@ -257,11 +257,19 @@ class LearnerConfig(_Section):
     samples: PosInt = 4096
     horizon: PosInt = 20
     temperature: PosFloat = 0.1  # MPPI lambda
+    temperature_units: Literal["score", "std"] = "score"  # λ in score units, or in units of each plan's score spread
     noise_std: PosFloat = 0.4
     noise_beta: UnitFloat = 0.5  # AR(1): eta_t = beta eta_{t-1} + (1-beta) eps_t
     model_hidden: tuple[int, ...] = (200, 200)
+    # The model standardises its inputs by the replay buffer's running std, but never by less
+    # than these scales (x, y m; vx, vy m/s; roll, pitch, yaw rad; setpoint x, y m). Once the
+    # puck is balanced, the buffer's std shrinks to ~2 cm and ~5 cm/s, and a puck released in a
+    # corner (20 cm) or crossing the plate (0.4 m/s) lies 8-10 std out, where the net only
+    # extrapolates. () = the running std alone.
+    obs_std_floor: tuple[float, ...] = (0.1, 0.1, 0.25, 0.25, 0.1, 0.1, 0.01, 0.1, 0.1)
     value_gamma: UnitFloat = 0.95  # bootstrap target of the value head
     alpha: NonNegFloat = 0.1  # MaxDiff temperature (first half), decays after
+    alpha_units: Literal["score", "std"] = "score"  # α per score unit, or per unit of each plan's score spread (services/learner/maxdiff.py)
     explore_dims: tuple[int, ...] = (0, 1, 2, 3)  # state dims in MaxDiff's log det
     # SAC
     sac_hidden: tuple[int, ...] = (256, 256)
@@ -410,6 +418,11 @@ def _check(cfg: Config, where: str) -> None:
         raise ConfigError(
             f"{where}: `learner.horizon` ({cfg.learner.horizon}) must exceed the number of "
             f"`learner.explore_dims` ({len(cfg.learner.explore_dims)}) for MaxDiff's covariance"
+        )
+    floor = cfg.learner.obs_std_floor
+    if floor and (len(floor) != 9 or any(not (f >= 0 and f < float("inf")) for f in floor)):
+        raise ConfigError(
+            f"{where}: `learner.obs_std_floor` must be 9 finite scales >= 0 (one per observation dim) or empty, got {list(floor)}"
         )
     if any(d < 0 or d >= 9 for d in cfg.learner.explore_dims):
         raise ConfigError(f"{where}: `learner.explore_dims` must index the 9-dim observation")

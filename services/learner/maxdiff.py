@@ -6,6 +6,13 @@ jitter so a collapsed trajectory gives a large negative, not −inf). With more
 spread-out (more "diffusive") predicted paths the bonus grows, which is what
 decorrelates the single-shot agent's experience (Berrueta et al. 2024).
 
+α is measured in score units (``alpha_units="score"``, as written in the paper), or
+per unit of the plan's score spread (``"std"``): the bonus is then α·σ(S)·½·log det Σ̂,
+so α keeps its meaning whatever the scale of the reward and of the learned value.
+On this task the difference is large: the summed SARSA values of 512 samples spread
+by σ(S) ≈ 1,000-15,000 reward units, their entropies by ≈ 1-1.5 nats, so in score
+units α = 0.1 moves no weight at all and MaxDiff plans exactly as NN-MPPI.
+
 α comes per ``command(x0, alpha=...)`` (the supervisor schedules it by step);
 ``alpha=0`` is evaluation: plain MPPI. The horizon must exceed the number of
 exploration dims, otherwise Σ̂_k is singular for every sample.
@@ -36,8 +43,19 @@ def trajectory_entropy(states: torch.Tensor, jitter: float = 1e-6) -> torch.Tens
 class MaxDiff(MPPI):
     """MPPI whose score adds α·½·log det Σ̂ over ``explore_dims``. ``command(x0, alpha=α)``."""
 
-    def __init__(self, *, explore_dims: Sequence[int], alpha: float = 0.1, jitter: float = 1e-6, **kw: Any):
+    def __init__(
+        self,
+        *,
+        explore_dims: Sequence[int],
+        alpha: float = 0.1,
+        jitter: float = 1e-6,
+        alpha_units: str = "score",
+        **kw: Any,
+    ):
         super().__init__(**kw)
+        if alpha_units not in ("score", "std"):
+            raise ValueError(f"alpha_units must be 'score' or 'std', got {alpha_units!r}")
+        self.alpha_units = alpha_units
         self.explore_dims = tuple(int(d) for d in explore_dims)
         if not self.explore_dims:
             raise ValueError("MaxDiff needs at least one exploration dim")
@@ -57,8 +75,13 @@ class MaxDiff(MPPI):
     def bonus_dims(self, ctx: dict[str, Any]) -> Sequence[int] | None:
         return self.explore_dims if self._alpha(ctx) > 0 else None
 
-    def bonus(self, states: torch.Tensor | None, ctx: dict[str, Any]) -> torch.Tensor | float:
+    def bonus(
+        self, states: torch.Tensor | None, ctx: dict[str, Any], score: torch.Tensor
+    ) -> torch.Tensor | float:
         alpha = self._alpha(ctx)
         if alpha <= 0 or states is None:
             return 0.0
+        if self.alpha_units == "std":
+            fin = score[torch.isfinite(score)]
+            alpha = alpha * (float(fin.std()) if fin.numel() > 1 else 1.0)
         return alpha * trajectory_entropy(states, self.jitter)

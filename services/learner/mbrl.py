@@ -92,6 +92,7 @@ class ModelBasedAgent(Agent):
             horizon=cfg.horizon,
             samples=cfg.samples,
             temperature=cfg.temperature,
+            temperature_units=cfg.temperature_units,
             noise_std=cfg.noise_std,
             noise_beta=cfg.noise_beta,
             rollout=self._rollout,
@@ -99,7 +100,9 @@ class ModelBasedAgent(Agent):
             seed=cfg.seed + 2,
         )
         if entropy:
-            self.planner: MPPI = MaxDiff(explore_dims=cfg.explore_dims, alpha=cfg.alpha, **common)
+            self.planner: MPPI = MaxDiff(
+                explore_dims=cfg.explore_dims, alpha=cfg.alpha, alpha_units=cfg.alpha_units, **common
+            )
         else:
             self.planner = MPPI(**common)
         # _lock guards the model's weights (update vs. snapshot); _act_lock the planner's state
@@ -115,6 +118,8 @@ class ModelBasedAgent(Agent):
         self._act_thread: int | None = None
         self._niced: set[int] = set()
         self.last_plan_ms = 0.0
+        #: how many samples the last plan's update really averaged (1/Σw²; 1 = the best sample alone)
+        self.last_effective_samples = 0.0
 
     # -- planning -----------------------------------------------------------------------------
     def _rollout(self, x0, u, state_dims):
@@ -150,6 +155,7 @@ class ModelBasedAgent(Agent):
             u0 = self.planner.command(torch.as_tensor(o, dtype=torch.float32), alpha=a_eff)
             a = u0.cpu().numpy().astype(np.float64)  # also waits for a CUDA plan to finish
             self.last_plan_ms = (time.perf_counter() - t0) * 1e3
+            self.last_effective_samples = self.planner.effective_samples()
         return a
 
     def close(self) -> None:
@@ -185,7 +191,7 @@ class ModelBasedAgent(Agent):
         self._lower_training_priority()
         if not self.ready():
             return {}
-        norm = self.buffer.normaliser()
+        norm = self.buffer.normaliser(self.cfg.obs_std_floor or None)
         sums: dict[str, float] = {}
         skipped = 0
         with self._lock:

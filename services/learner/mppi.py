@@ -14,6 +14,14 @@ One ``command(x0)``:
 2. samples u_k = clamp(a + η_k, lo, hi) (the clamp's effect is part of η_k);
 3. score S_k = Σ_t r(s_t, u_{k,t}) (+ ``bonus`` in subclasses, e.g. MaxDiff);
 4. weights w = softmax((S − max S)/λ); a_t ← clamp(a_t + Σ_k w_k η_{k,t});
+   λ is in score units (``temperature_units="score"``, the paper's λ = 0.1), or in
+   units of the plan's score spread (``"std"``: S/σ(S) before the softmax). On this
+   task the scores of 512 samples spread by thousands of reward units, so λ = 0.1 in
+   score units puts all weight on the best sample (``effective_samples()`` ≈ 1):
+   MPPI acts as best-of-K random shooting around the warm start. That is the regime
+   the paper's λ gives here, and the one that learns: with the weights spread
+   (``"std"``, λ = 0.3) the averaged perturbations are too small to tilt the plate
+   past the puck's static friction (2°), and a puck at rest off centre stays there;
 5. return a_0, then warm-start: shift a one step left, last step = 0.
 
 All tensors live on ``device``; the random stream is a seeded
@@ -72,6 +80,7 @@ class MPPI:
         u_max: float = 1.0,
         device: str | torch.device = "cpu",
         seed: int = 0,
+        temperature_units: str = "score",
     ):
         if rollout is None:
             if dynamics is None or reward is None:
@@ -85,6 +94,9 @@ class MPPI:
             raise ValueError(f"noise_beta must be in [0, 1), got {noise_beta}")
         self.nx, self.nu, self.horizon, self.samples = nx, nu, horizon, samples
         self.temperature, self.noise_std, self.noise_beta = temperature, noise_std, noise_beta
+        if temperature_units not in ("score", "std"):
+            raise ValueError(f"temperature_units must be 'score' or 'std', got {temperature_units!r}")
+        self.temperature_units = temperature_units
         self.u_min, self.u_max = u_min, u_max
         self.rollout_fn = rollout
         self.device = torch.device(device)
@@ -96,7 +108,32 @@ class MPPI:
         self.last_scores: torch.Tensor | None = None
 
     def reset(self) -> None:
-        self.nominal.zero_()
+        # a fresh tensor: after a plan, ``nominal`` is an inference tensor, not writable outside one
+        self.nominal = torch.zeros(self.horizon, self.nu, device=self.device)
+
+    def scale_scores(self, score: torch.Tensor) -> torch.Tensor:
+        """The rollout scores in the units λ (and a subclass's bonus) are measured in.
+
+        ``"score"``: as they are. ``"std"``: divided by this plan's spread (std over the
+        finite samples), so λ means the same whatever the reward's and the value head's
+        scale: a sample one λ below the best weighs 1/e of it.
+        """
+        if self.temperature_units == "std":
+            fin = score[torch.isfinite(score)]
+            spread = float(fin.std()) if fin.numel() > 1 else 0.0
+            if spread > 0:
+                return score / spread
+        return score
+
+    def weights(self, score: torch.Tensor) -> torch.Tensor:
+        """Softmax weights [K] of the (scaled) scores at temperature λ."""
+        return torch.softmax((score - score.max()) / self.temperature, dim=0)
+
+    def effective_samples(self) -> float:
+        """1 / Σ w² of the last plan: how many samples its update really averaged (K at most)."""
+        if self.last_weights is None:
+            return 0.0
+        return float(1.0 / (self.last_weights.double() ** 2).sum())
 
     def sample_noise(self) -> torch.Tensor:
         """AR(1)-filtered Gaussian noise [K, H, nu]."""
@@ -111,8 +148,10 @@ class MPPI:
             eta[:, t] = prev
         return eta
 
-    def bonus(self, states: torch.Tensor | None, ctx: dict[str, Any]) -> torch.Tensor | float:
-        """Extra score per sample [K] (0 here; MaxDiff adds its entropy)."""
+    def bonus(
+        self, states: torch.Tensor | None, ctx: dict[str, Any], score: torch.Tensor
+    ) -> torch.Tensor | float:
+        """Extra score per sample [K] beside the (scaled) rollout ``score`` (0 here; MaxDiff adds its entropy)."""
         return 0.0
 
     def bonus_dims(self, ctx: dict[str, Any]) -> Sequence[int] | None:
@@ -126,13 +165,14 @@ class MPPI:
         u = (self.nominal.unsqueeze(0) + eta).clamp_(self.u_min, self.u_max)
         eta = u - self.nominal.unsqueeze(0)  # the noise actually applied, after the clamp
         score, states = self.rollout_fn(x0, u, self.bonus_dims(ctx))
-        score = score + self.bonus(states, ctx)
+        score = self.scale_scores(score)
+        score = score + self.bonus(states, ctx, score)
         # a NaN score (a diverging model) would poison every weight: treat it as the worst sample
         score = torch.nan_to_num(score, nan=-torch.inf)
         if not torch.isfinite(score).any():
             w = torch.full_like(score, 1.0 / score.numel())
         else:
-            w = torch.softmax((score - score.max()) / self.temperature, dim=0)
+            w = self.weights(score)
         self.nominal.add_(torch.einsum("k,khu->hu", w, eta)).clamp_(self.u_min, self.u_max)
         a0 = self.nominal[0].clone()
         self.nominal = torch.roll(self.nominal, -1, dims=0)

@@ -144,3 +144,49 @@ def test_maxdiff_alpha_rewards_spread_and_zero_alpha_is_mppi():
     assert float((w * ent).sum()) > float(ent.mean())
     with pytest.raises(ValueError, match="horizon"):
         MaxDiff(**{**kw, "horizon": 1})
+
+
+def test_std_temperature_does_not_depend_on_the_reward_scale():
+    # in "std" units λ is measured in each plan's score spread: a reward 1000× larger plans the same
+    small = make(seed=7, temperature=0.3, temperature_units="std")
+    big = make(seed=7, temperature=0.3, temperature_units="std", reward=lambda x, u: 1000 * quad_reward(torch.tensor([1.0]))(x, u))
+    for _ in range(3):
+        assert torch.allclose(small.command(torch.zeros(1)), big.command(torch.zeros(1)), atol=1e-5)
+    # in score units the large reward collapses the weights onto one sample; in std units they stay spread
+    peaked = make(seed=7, temperature=0.1, reward=lambda x, u: 1000 * quad_reward(torch.tensor([1.0]))(x, u))
+    peaked.command(torch.zeros(1))
+    assert peaked.effective_samples() < 1.5
+    assert big.effective_samples() > 5
+    with pytest.raises(ValueError, match="temperature_units"):
+        make(temperature_units="kelvin")
+
+
+def test_reset_after_a_plan_zeroes_the_nominal():
+    p = make()
+    p.command(torch.zeros(1))
+    p.reset()
+    assert float(p.nominal.abs().sum()) == 0.0
+    assert p.command(torch.zeros(1)).shape == (1,)
+
+
+def test_maxdiff_alpha_in_std_units_keeps_its_weight_whatever_the_reward_scale():
+    kw = dict(nx=1, nu=1, horizon=10, samples=256, temperature=0.1, noise_std=0.5, dynamics=integrator, explore_dims=(0,), seed=5)
+
+    def planner(scale, units):
+        return MaxDiff(reward=lambda x, u: scale * quad_reward(torch.tensor([1.0]))(x, u), alpha_units=units, **kw)
+
+    # std units: the same plan for a reward 1000× larger (λ in score units scaled alike)
+    a = planner(1.0, "std")
+    b = MaxDiff(
+        reward=lambda x, u: 1000 * quad_reward(torch.tensor([1.0]))(x, u),
+        alpha_units="std",
+        **{**kw, "temperature": 100.0},
+    )
+    assert torch.allclose(a.command(torch.zeros(1), alpha=1.0), b.command(torch.zeros(1), alpha=1.0), atol=1e-4)
+    # score units: against a large reward the entropy moves nothing; in std units it does
+    plain = MPPI(reward=lambda x, u: 1000 * quad_reward(torch.tensor([1.0]))(x, u), **{k: v for k, v in kw.items() if k != "explore_dims"})
+    u_plain = plain.command(torch.zeros(1))
+    assert torch.allclose(planner(1000.0, "score").command(torch.zeros(1), alpha=0.1), u_plain)
+    assert not torch.allclose(planner(1000.0, "std").command(torch.zeros(1), alpha=0.1), u_plain)
+    with pytest.raises(ValueError, match="alpha_units"):
+        planner(1.0, "nats")
