@@ -253,12 +253,18 @@ class LearnerConfig(_Section):
     updates_per_step: PosInt = 5
     buffer_capacity: PosInt = 200_000
     learning_starts: NonNegInt = 128
+    # NN-MPPI / MaxDiff warm-up: the first warmup_steps actions of a run are a smooth random
+    # tilt (services/learner/warmup.py), so the buffer holds the far plate and fast crossings
+    warmup_steps: NonNegInt = 0
+    warmup_std: PosFloat = 0.6
+    warmup_beta: UnitFloat = 0.9
     # NN-MPPI / MaxDiff
     samples: PosInt = 4096
     horizon: PosInt = 20
     temperature: PosFloat = 0.1  # MPPI lambda
     temperature_units: Literal["score", "std"] = "score"  # λ in score units, or in units of each plan's score spread
     noise_std: PosFloat = 0.4
+    keep_nominal: bool = False  # MPPI: one of the K samples is the warm-started plan unperturbed
     noise_beta: UnitFloat = 0.5  # AR(1): eta_t = beta eta_{t-1} + (1-beta) eps_t
     model_hidden: tuple[int, ...] = (200, 200)
     # The model standardises its inputs by the replay buffer's running std, but never by less
@@ -269,7 +275,7 @@ class LearnerConfig(_Section):
     obs_std_floor: tuple[float, ...] = (0.1, 0.1, 0.25, 0.25, 0.1, 0.1, 0.01, 0.1, 0.1)
     value_gamma: UnitFloat = 0.95  # bootstrap target of the value head
     alpha: NonNegFloat = 0.1  # MaxDiff temperature (first half), decays after
-    alpha_units: Literal["score", "std"] = "score"  # α per score unit, or per unit of each plan's score spread (services/learner/maxdiff.py)
+    alpha_units: Literal["score", "std"] = "std"  # α per score unit, or per unit of each plan's score spread (services/learner/maxdiff.py)
     explore_dims: tuple[int, ...] = (0, 1, 2, 3)  # state dims in MaxDiff's log det
     # SAC
     sac_hidden: tuple[int, ...] = (256, 256)

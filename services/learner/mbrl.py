@@ -29,6 +29,7 @@ from services.learner.maxdiff import MaxDiff
 from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RolloutEngine
 from services.learner.mppi import MPPI
 from services.learner.replay import ReplayBuffer, check_finite
+from services.learner.warmup import Warmup
 from shared.config import LearnerConfig
 
 
@@ -93,12 +94,14 @@ class ModelBasedAgent(Agent):
             samples=cfg.samples,
             temperature=cfg.temperature,
             temperature_units=cfg.temperature_units,
+            keep_nominal=cfg.keep_nominal,
             noise_std=cfg.noise_std,
             noise_beta=cfg.noise_beta,
             rollout=self._rollout,
             device=self.device,
             seed=cfg.seed + 2,
         )
+        self.warmup = Warmup(cfg.warmup_std, cfg.warmup_beta, seed=cfg.seed + 3)
         if entropy:
             self.planner: MPPI = MaxDiff(
                 explore_dims=cfg.explore_dims, alpha=cfg.alpha, alpha_units=cfg.alpha_units, **common
@@ -151,6 +154,11 @@ class ModelBasedAgent(Agent):
         self._act_thread = threading.get_ident()
         with self._act_lock:
             t0 = time.perf_counter()
+            if explore and self.steps_observed < self.cfg.warmup_steps:
+                a = self.warmup.next()
+                self.last_plan_ms = (time.perf_counter() - t0) * 1e3
+                self.last_effective_samples = 0.0
+                return a
             self._plan_net(o)
             u0 = self.planner.command(torch.as_tensor(o, dtype=torch.float32), alpha=a_eff)
             a = u0.cpu().numpy().astype(np.float64)  # also waits for a CUDA plan to finish
@@ -225,6 +233,7 @@ class ModelBasedAgent(Agent):
                 "opt": self.opt.state_dict(),
                 "buffer": self.buffer.state_dict(),
                 "planner": self.planner.state_dict(),
+                "warmup": self.warmup.state_dict(),
                 "updates_done": self.updates_done,
                 "steps_observed": self.steps_observed,
                 "model_version": self._model_version,
@@ -236,6 +245,8 @@ class ModelBasedAgent(Agent):
             self.opt.load_state_dict(state["opt"])
             self.buffer.load_state_dict(state["buffer"])
             self.planner.load_state_dict(state["planner"])
+            if "warmup" in state:
+                self.warmup.load_state_dict(state["warmup"])
             self.updates_done = state["updates_done"]
             self.steps_observed = state["steps_observed"]
             self._model_version = state["model_version"]

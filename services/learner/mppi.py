@@ -11,7 +11,10 @@ One ``command(x0)``:
 
 1. noise ε ~ N(0, σ²) [K, H, nu], AR(1)-filtered along the horizon,
    η_t = β·η_{t−1} + (1 − β)·ε_t, so sampled sequences are smooth;
-2. samples u_k = clamp(a + η_k, lo, hi) (the clamp's effect is part of η_k);
+2. samples u_k = clamp(a + η_k, lo, hi) (the clamp's effect is part of η_k); with
+   ``keep_nominal``, η_0 = 0: the warm-started plan is one of the K samples, so
+   when the weights pick one sample (see 4.) a plan no sample beats is kept
+   instead of being replaced by the best of K perturbations of it;
 3. score S_k = Σ_t r(s_t, u_{k,t}) (+ ``bonus`` in subclasses, e.g. MaxDiff);
 4. weights w = softmax((S − max S)/λ); a_t ← clamp(a_t + Σ_k w_k η_{k,t});
    λ is in score units (``temperature_units="score"``, the paper's λ = 0.1), or in
@@ -81,6 +84,7 @@ class MPPI:
         device: str | torch.device = "cpu",
         seed: int = 0,
         temperature_units: str = "score",
+        keep_nominal: bool = False,
     ):
         if rollout is None:
             if dynamics is None or reward is None:
@@ -97,6 +101,7 @@ class MPPI:
         if temperature_units not in ("score", "std"):
             raise ValueError(f"temperature_units must be 'score' or 'std', got {temperature_units!r}")
         self.temperature_units = temperature_units
+        self.keep_nominal = bool(keep_nominal)
         self.u_min, self.u_max = u_min, u_max
         self.rollout_fn = rollout
         self.device = torch.device(device)
@@ -162,6 +167,8 @@ class MPPI:
     def command(self, x0: torch.Tensor, **ctx: Any) -> torch.Tensor:
         x0 = torch.as_tensor(x0, dtype=torch.float32, device=self.device)
         eta = self.sample_noise()
+        if self.keep_nominal:
+            eta[0] = 0.0  # sample 0 is the warm-started plan itself: a plan no sample beats is kept
         u = (self.nominal.unsqueeze(0) + eta).clamp_(self.u_min, self.u_max)
         eta = u - self.nominal.unsqueeze(0)  # the noise actually applied, after the clamp
         score, states = self.rollout_fn(x0, u, self.bonus_dims(ctx))

@@ -190,3 +190,13 @@ def test_maxdiff_alpha_in_std_units_keeps_its_weight_whatever_the_reward_scale()
     assert not torch.allclose(planner(1000.0, "std").command(torch.zeros(1), alpha=0.1), u_plain)
     with pytest.raises(ValueError, match="alpha_units"):
         planner(1.0, "nats")
+
+
+def test_keep_nominal_keeps_a_plan_no_sample_beats():
+    # the warm-started plan is optimal (u = 0 at the target): with keep_nominal it is kept exactly
+    kw = dict(temperature=1e-6, reward=quad_reward(torch.tensor([0.0])), noise_std=0.5)
+    kept = make(seed=2, keep_nominal=True, **kw)
+    assert float(kept.command(torch.zeros(1))) == 0.0
+    assert float(kept.last_weights[0]) > 0.99
+    # without it the best of K perturbations replaces the optimal plan
+    assert float(make(seed=2, **kw).command(torch.zeros(1))) != 0.0
