@@ -30,6 +30,7 @@ def cfg_for(algo, **over):
         "learner.model_hidden": [32, 32],
         "learner.sac_hidden": [32, 32],
         "learner.buffer_capacity": 500,
+        "learner.warmup_steps": 0,  # these tests are about the planner; the warm-up has its own
         "task.train_steps": 100,
     }
     base.update(over)
@@ -215,3 +216,38 @@ def test_a_separate_training_thread_is_niced_and_the_planning_thread_is_not():
     th.start()
     th.join(timeout=30)
     assert seen["delta"] in (5, 19 - before)  # capped at 19
+
+
+@pytest.mark.parametrize("algo", ["mppi", "maxdiff"])
+def test_warmup_drives_smooth_random_tilts_then_the_planner_takes_over(algo, tmp_path):
+    agent = make_agent(cfg_for(algo, **{"learner.warmup_steps": 30}))
+    obs = START.copy()
+    acts = []
+    for _ in range(30):
+        a = agent.act(obs, explore=True)
+        assert agent.last_effective_samples == 0.0  # no plan behind it
+        nxt, r = toy_step(obs, a)
+        agent.observe(obs, a, r, nxt)
+        agent.update()  # the model learns from the warm-up's transitions
+        acts.append(a)
+        obs = nxt
+    acts = np.array(acts)
+    assert np.all(np.abs(acts) <= 1.0) and acts.std() > 0.2
+    # smooth: consecutive actions are strongly correlated
+    assert np.corrcoef(acts[:-1, 0], acts[1:, 0])[0, 1] > 0.6
+    assert agent.updates_done > 0
+    # evaluation never uses it, and after warmup_steps the planner acts
+    fresh = make_agent(cfg_for(algo, **{"learner.warmup_steps": 30}))
+    fresh.act(START, explore=False)
+    assert fresh.last_effective_samples >= 1.0
+    agent.act(obs, explore=True)
+    assert agent.last_effective_samples >= 1.0
+
+
+def test_warmup_resumes_where_it_left_off(tmp_path):
+    cfg = cfg_for("mppi", **{"learner.warmup_steps": 40})
+    a, b = make_agent(cfg), make_agent(cfg)
+    obs = run(a, START.copy(), 10, learn=False)
+    a.save(tmp_path / "ck.pt")
+    b.load(tmp_path / "ck.pt")
+    assert np.array_equal(a.act(obs, explore=True), b.act(obs, explore=True))
