@@ -267,12 +267,12 @@ class LearnerConfig(_Section):
     keep_nominal: bool = False  # MPPI: one of the K samples is the warm-started plan unperturbed
     noise_beta: UnitFloat = 0.5  # AR(1): eta_t = beta eta_{t-1} + (1-beta) eps_t
     model_hidden: tuple[int, ...] = (200, 200)
-    # The model standardises its inputs by the replay buffer's running std, but never by less
-    # than these scales (x, y m; vx, vy m/s; roll, pitch, yaw rad; setpoint x, y m). Once the
-    # puck is balanced, the buffer's std shrinks to ~2 cm and ~5 cm/s, and a puck released in a
-    # corner (20 cm) or crossing the plate (0.4 m/s) lies 8-10 std out, where the net only
-    # extrapolates. () = the running std alone.
-    obs_std_floor: tuple[float, ...] = (0.1, 0.1, 0.25, 0.25, 0.1, 0.1, 0.01, 0.1, 0.1)
+    # Optional lower bounds on the scales the model standardises its inputs by (x, y m; vx, vy
+    # m/s; roll, pitch, yaw rad; setpoint x, y m), e.g. (0.1, 0.1, 0.25, 0.25, 0.1, 0.1, 0.01,
+    # 0.1, 0.1); () = the replay buffer's running std alone. With floors, a buffer holding only
+    # a balanced puck (std ~2 cm) no longer puts a corner 10 std out, but inputs near the centre
+    # are compressed: with the warm-up filling the buffer's std instead, the default is none.
+    obs_std_floor: tuple[float, ...] = ()
     value_gamma: UnitFloat = 0.95  # bootstrap target of the value head
     alpha: NonNegFloat = 0.1  # MaxDiff temperature (first half), decays after
     alpha_units: Literal["score", "std"] = "std"  # α per score unit, or per unit of each plan's score spread (services/learner/maxdiff.py)
