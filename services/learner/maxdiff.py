@@ -11,7 +11,7 @@ per unit of the plan's score spread (``"std"``): the bonus is then α·σ(S)·½
 so α keeps its meaning whatever the scale of the reward and of the learned value.
 On this task the difference is large: the summed SARSA values of 512 samples spread
 by σ(S) ≈ 1,000-15,000 reward units, their entropies by ≈ 1-1.5 nats, so in score
-units α = 0.1 moves no weight at all and MaxDiff plans exactly as NN-MPPI. In
+units α = 0.1 moves next to no weight and MaxDiff plans as NN-MPPI does. In
 "std" units (the default) it explores: on the centre task (sim, 10,000 steps,
 K = 512, 3 seeds) its corner evaluation was 3.34 ± 4.28 cm against 3.81 ± 4.52
 in score units, and NN-MPPI's 4.24 ± 4.91 (bench/bench_learning.py).
