@@ -12,9 +12,11 @@ so α keeps its meaning whatever the scale of the reward and of the learned valu
 On this task the difference is large: the summed SARSA values of 512 samples spread
 by σ(S) ≈ 1,000-15,000 reward units, their entropies by ≈ 1-1.5 nats, so in score
 units α = 0.1 moves next to no weight and MaxDiff plans as NN-MPPI does. In
-"std" units (the default) it explores: on the centre task (sim, 10,000 steps,
-K = 512, 3 seeds) its corner evaluation was 3.34 ± 4.28 cm against 3.81 ± 4.52
-in score units, and NN-MPPI's 4.24 ± 4.91 (bench/bench_learning.py).
+"std" units (the default) it explores: centre task (sim, 10,000 steps, K = 512),
+steps 1,000-5,000 with the puck over 10 cm out were 3-9 % (5 seeds) against
+0-5 % in score units (3 seeds). Its corner evaluation was no better for it:
+3.99 ± 4.56 cm over 5 seeds (2.21 to 5.74 per seed) against 3.81 ± 4.52 over 3
+(bench/bench_learning.py).
 
 α comes per ``command(x0, alpha=...)`` (the supervisor schedules it by step);
 ``alpha=0`` is evaluation: plain MPPI. The horizon must exceed the number of
