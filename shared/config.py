@@ -426,7 +426,7 @@ def _check(cfg: Config, where: str) -> None:
             f"`learner.explore_dims` ({len(cfg.learner.explore_dims)}) for MaxDiff's covariance"
         )
     floor = cfg.learner.obs_std_floor
-    if floor and (len(floor) != 9 or any(not (f >= 0 and f < float("inf")) for f in floor)):
+    if floor and (len(floor) != 9 or any(not (math.isfinite(f) and f >= 0) for f in floor)):
         raise ConfigError(
             f"{where}: `learner.obs_std_floor` must be 9 finite scales >= 0 (one per observation dim) or empty, got {list(floor)}"
         )

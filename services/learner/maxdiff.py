@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from services.learner.mppi import MPPI
+from services.learner.mppi import MPPI, check_units, score_spread
 
 
 def trajectory_entropy(states: torch.Tensor, jitter: float = 1e-6) -> torch.Tensor:
@@ -58,9 +58,7 @@ class MaxDiff(MPPI):
         **kw: Any,
     ):
         super().__init__(**kw)
-        if alpha_units not in ("score", "std"):
-            raise ValueError(f"alpha_units must be 'score' or 'std', got {alpha_units!r}")
-        self.alpha_units = alpha_units
+        self.alpha_units = check_units("alpha_units", alpha_units)
         self.explore_dims = tuple(int(d) for d in explore_dims)
         if not self.explore_dims:
             raise ValueError("MaxDiff needs at least one exploration dim")
@@ -87,6 +85,6 @@ class MaxDiff(MPPI):
         if alpha <= 0 or states is None:
             return 0.0
         if self.alpha_units == "std":
-            fin = score[torch.isfinite(score)]
-            alpha = alpha * (float(fin.std()) if fin.numel() > 1 else 1.0)
+            spread = score_spread(score)
+            alpha = alpha * (1.0 if spread is None else spread)
         return alpha * trajectory_entropy(states, self.jitter)

@@ -45,6 +45,22 @@ Rollout = Callable[
 ]
 
 
+SCORE_UNITS = ("score", "std")
+
+
+def check_units(name: str, units: str) -> str:
+    """``units`` if it is one of SCORE_UNITS, else a ValueError naming the option."""
+    if units not in SCORE_UNITS:
+        raise ValueError(f"{name} must be 'score' or 'std', got {units!r}")
+    return units
+
+
+def score_spread(score: torch.Tensor) -> float | None:
+    """Std of the finite scores of one plan (None with fewer than two): the "std" unit."""
+    fin = score[torch.isfinite(score)]
+    return float(fin.std()) if fin.numel() > 1 else None
+
+
 def loop_rollout(dynamics: Dynamics, reward: Reward) -> Rollout:
     """A ``Rollout`` from per-step callables (reference implementation, any system)."""
 
@@ -98,9 +114,7 @@ class MPPI:
             raise ValueError(f"noise_beta must be in [0, 1), got {noise_beta}")
         self.nx, self.nu, self.horizon, self.samples = nx, nu, horizon, samples
         self.temperature, self.noise_std, self.noise_beta = temperature, noise_std, noise_beta
-        if temperature_units not in ("score", "std"):
-            raise ValueError(f"temperature_units must be 'score' or 'std', got {temperature_units!r}")
-        self.temperature_units = temperature_units
+        self.temperature_units = check_units("temperature_units", temperature_units)
         self.keep_nominal = bool(keep_nominal)
         self.u_min, self.u_max = u_min, u_max
         self.rollout_fn = rollout
@@ -124,9 +138,8 @@ class MPPI:
         scale: a sample one λ below the best weighs 1/e of it.
         """
         if self.temperature_units == "std":
-            fin = score[torch.isfinite(score)]
-            spread = float(fin.std()) if fin.numel() > 1 else 0.0
-            if spread > 0:
+            spread = score_spread(score)
+            if spread:
                 return score / spread
         return score
 

@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -265,8 +266,7 @@ def test_arbitrary_task_moves_the_setpoint_every_900_steps(tmp_path):
 # -- the real entry point ---------------------------------------------------------------------
 
 
-def _cli(*args, timeout=240):
-    return run_cli(*args, timeout=timeout)
+_cli = partial(run_cli, timeout=240)
 
 
 def _need_sim():

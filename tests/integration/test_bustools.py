@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
+from functools import partial
 
 from tests.procs import run_cli
 
-
-def cli(*args: str, timeout: float = 30.0):
-    return run_cli(*args, timeout=timeout)
+cli = partial(run_cli, timeout=30.0)
 
 
 def test_topics_lists_every_schema_with_fields():

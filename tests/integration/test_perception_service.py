@@ -9,14 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from tests.procs import run_cli
+from tests.procs import run_cli as cli
 
 DEG = np.pi / 180
 FPS = 60.0
-
-
-def cli(*args: str, timeout: float = 60.0):
-    return run_cli(*args, timeout=timeout)
 
 
 class FramePublisher(threading.Thread):

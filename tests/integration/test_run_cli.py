@@ -7,13 +7,10 @@ import time
 
 import pytest
 
-from tests.procs import free_port, run_cli
+from tests.procs import free_port
+from tests.procs import run_cli as cli
 
 pytestmark = [pytest.mark.timeout(120)]
-
-
-def cli(*args, timeout=60):
-    return run_cli(*args, timeout=timeout)
 
 
 @pytest.mark.parametrize(
