@@ -266,6 +266,10 @@ class LearnerConfig(_Section):
     noise_std: PosFloat = 0.4
     keep_nominal: bool = False  # MPPI: one of the K samples is the warm-started plan unperturbed
     noise_beta: UnitFloat = 0.5  # AR(1): eta_t = beta eta_{t-1} + (1-beta) eps_t
+    # what a rollout scores: "values", the sum of the value head over the horizon (the MaxDiff
+    # authors' code); "rewards", the task reward on the predicted states plus the value head
+    # at the horizon's end (services/learner/model.py)
+    objective: Literal["values", "rewards"] = "values"
     model_hidden: tuple[int, ...] = (200, 200)
     # Optional lower bounds on the scales the model standardises its inputs by (x, y m; vx, vy
     # m/s; roll, pitch, yaw rad; setpoint x, y m), e.g. (0.1, 0.1, 0.25, 0.25, 0.1, 0.1, 0.01,

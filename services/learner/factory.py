@@ -22,7 +22,9 @@ def make_agent(cfg: Config) -> Agent:
     if algo in ("mppi", "maxdiff"):
         from services.learner.mbrl import ModelBasedAgent
 
-        return ModelBasedAgent(cfg.learner, entropy=algo == "maxdiff", min_capacity=cfg.task.train_steps)
+        return ModelBasedAgent(
+            cfg.learner, entropy=algo == "maxdiff", min_capacity=cfg.task.train_steps, reward=cfg.reward
+        )
     if algo == "sac":
         from services.learner.sac import SACAgent
 

@@ -26,11 +26,11 @@ import torch
 
 from services.learner.agent import ACT_DIM, OBS_DIM, Agent
 from services.learner.maxdiff import MaxDiff
-from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RolloutEngine
+from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RewardObjective, RolloutEngine
 from services.learner.mppi import MPPI
 from services.learner.replay import ReplayBuffer, check_finite
 from services.learner.warmup import Warmup
-from shared.config import LearnerConfig
+from shared.config import LearnerConfig, RewardConfig
 
 
 def resolve_device(name: str) -> torch.device:
@@ -72,13 +72,27 @@ def as_obs(obs: Any) -> np.ndarray:
 class ModelBasedAgent(Agent):
     """NN-MPPI (``entropy=False``, name "mppi") or MaxDiff (``entropy=True``, name "maxdiff")."""
 
-    def __init__(self, cfg: LearnerConfig, *, entropy: bool, min_capacity: int = 0):
+    def __init__(
+        self,
+        cfg: LearnerConfig,
+        *,
+        entropy: bool,
+        min_capacity: int = 0,
+        reward: RewardConfig | None = None,
+    ):
         self.cfg = cfg
         self.name = "maxdiff" if entropy else "mppi"
         self.entropy = entropy
         self.device = resolve_device(cfg.device)
         set_threads(cfg)
-        self.engine = RolloutEngine(self.device, cfg.plan_workers, cfg.plan_chunk_rows)
+        # learner.objective = "rewards" scores rollouts by the task's reward (``reward``, the
+        # run's RewardConfig) plus a terminal value; "values" by the value head alone
+        objective = (
+            RewardObjective.from_config(reward or RewardConfig(), cfg.value_gamma)
+            if cfg.objective == "rewards"
+            else None
+        )
+        self.engine = RolloutEngine(self.device, cfg.plan_workers, cfg.plan_chunk_rows, objective)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.model = DynamicsModel(cfg.model_hidden).to(self.device)

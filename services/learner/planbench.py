@@ -38,21 +38,30 @@ def _stats(ms: list[float]) -> dict[str, float]:
     }
 
 
-def plan_flops(samples: int, horizon: int, hidden: tuple[int, ...], with_states: bool) -> int:
-    """FLOPs of one plan's rollout (see the module docstring)."""
+def plan_flops(
+    samples: int, horizon: int, hidden: tuple[int, ...], with_states: bool, objective: str = "values"
+) -> int:
+    """FLOPs of one plan's rollout (see the module docstring).
+
+    ``objective="rewards"`` (``learner.objective``): the dynamics net every step, the
+    value net once at the horizon's end (the reward's elementwise ops are not counted).
+    """
     from services.learner.model import ACT_DIM, PRED_DIMS
 
     dims = (PRED_DIMS + ACT_DIM, *hidden)
     per_net = sum(2 * a * b for a, b in zip(dims[:-1], dims[1:], strict=True))
-    per_step = 2 * per_net + 2 * dims[-1]  # both stacks + value output
+    value = per_net + 2 * dims[-1]  # one value evaluation: hidden stack + output
     dyn_out = 2 * dims[-1] * PRED_DIMS
+    if objective == "rewards":
+        return samples * (horizon * (per_net + dyn_out) + value)
     dyn_steps = horizon if with_states else horizon - 1  # MPPI skips the last, unused dynamics step
-    return samples * (horizon * per_step + dyn_steps * dyn_out)
+    return samples * (horizon * (per_net + value) + dyn_steps * dyn_out)
 
 
 FLOP_FORMULA = (
     "K*(H*(2*(2*(9*h1 + h1*h2)) + 2*h2) + H'*2*h2*7), both nets (dynamics, value), "
-    "H' = H (MaxDiff) or H-1 (MPPI), 2*m*n*k per GEMM"
+    "H' = H (MaxDiff) or H-1 (MPPI), 2*m*n*k per GEMM; with learner.objective = rewards "
+    "K*(H*(2*(9*h1 + h1*h2) + 2*h2*7) + 2*(9*h1 + h1*h2) + 2*h2): the value net once"
 )
 
 
@@ -118,7 +127,7 @@ def measure(
             if th is not None:
                 th.join(timeout=30)
         with_states = lcfg.algo == "maxdiff"
-        flops = plan_flops(lcfg.samples, lcfg.horizon, tuple(lcfg.model_hidden), with_states)
+        flops = plan_flops(lcfg.samples, lcfg.horizon, tuple(lcfg.model_hidden), with_states, lcfg.objective)
         st = _stats(ms)
         out: dict[str, Any] = {
             "samples": lcfg.samples,
