@@ -253,9 +253,6 @@ class LearnerConfig(_Section):
     updates_per_step: PosInt = 5
     buffer_capacity: PosInt = 200_000
     learning_starts: NonNegInt = 128
-    # NN-MPPI / MaxDiff model training: a transition is drawn ∝ (transitions in its 3 cm cell of
-    # the plate)^-replay_balance; 0 uniform, 1 every visited cell equally (services/learner/replay.py)
-    replay_balance: UnitFloat = 0.0
     # NN-MPPI / MaxDiff warm-up: the first warmup_steps actions of a run are a smooth random
     # tilt (services/learner/warmup.py), so the buffer holds the far plate and fast crossings
     warmup_steps: NonNegInt = 0

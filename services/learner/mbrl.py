@@ -99,12 +99,7 @@ class ModelBasedAgent(Agent):
         self.opt = make_adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         # single-shot: nothing is ever evicted during a run of the configured length
         self.buffer = ReplayBuffer(
-            OBS_DIM,
-            ACT_DIM,
-            max(cfg.buffer_capacity, min_capacity),
-            PRED_DIMS,
-            seed=cfg.seed + 1,
-            balance=cfg.replay_balance,
+            OBS_DIM, ACT_DIM, max(cfg.buffer_capacity, min_capacity), PRED_DIMS, seed=cfg.seed + 1
         )
         common = dict(
             nx=OBS_DIM,

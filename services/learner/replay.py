@@ -57,28 +57,9 @@ class _Running:
 class ReplayBuffer:
     """Ring buffer of transitions. Shapes: obs [obs_dim], act [act_dim], rew scalar."""
 
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        capacity: int,
-        pred_dims: int,
-        seed: int = 0,
-        balance: float = 0.0,
-        cell_m: float = 0.03,
-    ):
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, pred_dims: int, seed: int = 0):
         if capacity <= 0:
             raise ValueError(f"replay capacity must be > 0, got {capacity}")
-        if not (np.isfinite(balance) and 0.0 <= balance <= 1.0):
-            raise ValueError(f"replay balance must be in [0, 1], got {balance}")
-        if not (np.isfinite(cell_m) and cell_m > 0):
-            raise ValueError(f"replay cell size must be > 0, got {cell_m}")
-        #: sampling weight of a transition ∝ (transitions in its puck-position cell)^-balance:
-        #: 0 uniform, 1 every visited cell of the plate equally often (see ``sample``)
-        self.balance, self.cell_m = float(balance), float(cell_m)
-        self.cell = np.zeros(capacity, np.int64)  # a compact id per cell (``_cell_id``)
-        self._cell_ids: dict[tuple[int, int], int] = {}
-        self._cell_count = np.zeros(64, np.int64)
         self.obs_dim, self.act_dim, self.capacity, self.pred_dims = obs_dim, act_dim, capacity, pred_dims
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.act = np.zeros((capacity, act_dim), np.float32)
@@ -112,9 +93,6 @@ class ReplayBuffer:
                 self.next_act[prev] = act
                 self.has_next[prev] = 1.0
         i = self.pos
-        if self.size == self.capacity:  # overwriting the oldest: it leaves its cell
-            self._cell_count[self.cell[i]] -= 1
-        self._count_cell(i, obs)
         self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = obs, act, rew, next_obs
         self.next_act[i] = 0.0
         self.has_next[i] = 0.0
@@ -125,33 +103,10 @@ class ReplayBuffer:
         self.delta_stats.add((next_obs[: self.pred_dims] - obs[: self.pred_dims]).astype(np.float64))
         self.rew_stats.add(np.array([rew]))
 
-    def _count_cell(self, i: int, obs: np.ndarray) -> None:
-        # slot i's square cell of the plate, by the puck's position (dims 0, 1)
-        key = (int(np.floor(float(obs[0]) / self.cell_m)), int(np.floor(float(obs[1]) / self.cell_m)))
-        c = self._cell_ids.setdefault(key, len(self._cell_ids))
-        if c >= len(self._cell_count):
-            self._cell_count = np.concatenate([self._cell_count, np.zeros_like(self._cell_count)])
-        self.cell[i] = c
-        self._cell_count[c] += 1
-
-    def sampling_weights(self) -> np.ndarray:
-        """Probability [size] of each stored transition in ``sample``."""
-        if self.balance <= 0:
-            return np.full(self.size, 1.0 / self.size)
-        counts = self._cell_count[self.cell[: self.size]].astype(float)
-        w = counts**-self.balance
-        return w / w.sum()
-
     def sample(self, batch_size: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-        """A batch drawn with replacement: uniformly, or with ``balance`` > 0 favouring the
-        transitions from rarely visited parts of the plate (a single-shot run spends nearly
-        all its steps near the setpoint; the corners it saw early would be 1 % of a batch)."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        if self.balance > 0:
-            idx = self.rng.choice(self.size, size=batch_size, p=self.sampling_weights())
-        else:
-            idx = self.rng.integers(0, self.size, size=batch_size)
+        idx = self.rng.integers(0, self.size, size=batch_size)
         return {f: torch.as_tensor(getattr(self, f)[idx], device=device) for f in _FIELDS}
 
     def normaliser(self, obs_std_floor: Any = None) -> dict[str, Any]:
@@ -193,9 +148,6 @@ class ReplayBuffer:
             getattr(self, f)[:n] = st[f]
             getattr(self, f)[n:] = 0
         self.size, self.pos, self.total_added = n, st["pos"], st["total_added"]
-        self._cell_ids, self._cell_count = {}, np.zeros(64, np.int64)
-        for i in range(n):  # the cells follow from the stored observations
-            self._count_cell(i, self.obs[i])
         self.rng.bit_generator.state = st["rng"]
         for k, s in (("obs", self.obs_stats), ("delta", self.delta_stats), ("rew", self.rew_stats)):
             s.n, s.s1, s.s2 = st["stats"][k][0], np.array(st["stats"][k][1]), np.array(st["stats"][k][2])

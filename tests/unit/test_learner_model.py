@@ -127,34 +127,6 @@ def test_buffer_wraps_at_capacity_and_refuses_nan():
     assert b.total_added == 5
 
 
-def test_balanced_replay_draws_rarely_visited_cells_as_often_as_the_crowded_one():
-    def fill(balance, capacity=200):
-        b = ReplayBuffer(9, 2, capacity=capacity, pred_dims=PRED_DIMS, seed=3, balance=balance)
-        for i in range(100):  # 90 steps at the centre, 10 in a corner 15 cm out
-            s = np.zeros(9)
-            s[:2] = (0.15, 0.15) if i % 10 == 0 else (0.001 * (i % 7), 0.0)
-            b.add(s, [0.0, 0.0], -1.0, s)
-        return b
-
-    def corner_share(b):
-        obs = b.sample(20_000)["obs"].numpy()
-        return float((obs[:, 0] > 0.1).mean())
-
-    assert abs(corner_share(fill(0.0)) - 0.1) < 0.02  # uniform: as often as it was visited
-    assert abs(corner_share(fill(1.0)) - 0.5) < 0.03  # balanced: each visited cell alike
-    assert 0.2 < corner_share(fill(0.5)) < 0.3  # in between: 1/(1 + 3)
-    # the cells follow from the stored observations: a checkpoint restores the same draw
-    b = fill(1.0)
-    c = ReplayBuffer(9, 2, capacity=200, pred_dims=PRED_DIMS, seed=9, balance=1.0)
-    c.load_state_dict(b.state_dict())
-    np.testing.assert_allclose(c.sampling_weights(), b.sampling_weights())
-    # wrapping: the overwritten transitions leave their cells
-    w = fill(1.0, capacity=50)
-    assert w._cell_count.sum() == 50
-    with pytest.raises(ValueError, match="balance"):
-        ReplayBuffer(9, 2, capacity=10, pred_dims=PRED_DIMS, balance=1.5)
-
-
 def test_model_learns_a_linear_system():
     rng = np.random.default_rng(0)
     b = ReplayBuffer(9, 2, capacity=2000, pred_dims=PRED_DIMS)
