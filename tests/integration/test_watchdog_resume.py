@@ -101,7 +101,9 @@ def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_ru
 
         assert ask({"op": "start", "algo": "pd", "run_id": "k"})["ok"]
         deadline = time.monotonic() + 60
-        while ask({"op": "status"})["step"] < 10 and time.monotonic() < deadline:
+        # past step 15 before the kill: what the new supervisor resumes from may lag the sim's
+        # step count by the last control period or two, and it must still be well past 0
+        while ask({"op": "status"})["step"] < 15 and time.monotonic() < deadline:
             time.sleep(0.2)
         cmds = []
         sub = Subscriber(s, "command", "sim", on_msg=lambda m: cmds.append(time.monotonic()))
