@@ -362,14 +362,19 @@ class RolloutEngine:
         return score, (states.transpose(0, 1) if states is not None else None)
 
     @staticmethod
+    def _start_rows(buf, x0, n):
+        """Views of a worker's buffers for n rows: x = [s | u], s set to the start state, Δs, Q."""
+        x = buf["x"][:n]
+        s = x[:, :PRED_DIMS]
+        s.copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
+        return x, s, buf["d"][:n], buf["q"][:n]
+
+    @staticmethod
     def _rollout_rows(net, buf, x0, u_t, c0, c1, score, states, dims) -> None:
         t = net.t
         n = c1 - c0
         horizon = u_t.shape[0]
-        x = buf["x"][:n]
-        s = x[:, :PRED_DIMS]
-        s.copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
-        d, q = buf["d"][:n], buf["q"][:n]
+        x, s, d, q = RolloutEngine._start_rows(buf, x0, n)
         sc = score[c0:c1]
         n_layers = net.n_hidden_layers
         w_dout_t = t["wd_out"].t()
@@ -397,10 +402,7 @@ class RolloutEngine:
         t = net.t
         n = c1 - c0
         horizon = u_t.shape[0]
-        x = buf["x"][:n]
-        s = x[:, :PRED_DIMS]
-        s.copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
-        d, q = buf["d"][:n], buf["q"][:n]
+        x, s, d, q = RolloutEngine._start_rows(buf, x0, n)
         sc = score[c0:c1]
         sp = net.setpoint
         n_layers = net.n_hidden_layers
