@@ -190,6 +190,8 @@ def aggregate(results: list[dict]) -> dict:
             "mse_m2": _mean([r["eval"]["mse_m2"] for r in ok]),
             "settled_mean_error_m": _mean([r["eval"].get("settled_mean_error_m", math.nan) for r in ok]),
             "settled_std_error_m": _mean([r["eval"].get("settled_std_error_m", math.nan) for r in ok]),
+            "settled_offset_m": _mean([r["eval"].get("settled_offset_m", math.nan) for r in ok]),
+            "settled_wobble_m": _mean([r["eval"].get("settled_wobble_m", math.nan) for r in ok]),
             "arc_length_m": _mean([r["eval"]["arc_length_m"] for r in ok]),
             "plan_ms_p50": _mean([r["plan_ms_p50"] for r in ok]),
             "plan_ms_p99": _mean([r["plan_ms_p99"] for r in ok]),

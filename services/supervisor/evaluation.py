@@ -221,6 +221,15 @@ def settled_steps(cfg: Config) -> int:
     return int(round(cfg.task.eval_settled_s * cfg.task.control_hz))
 
 
+def hold_offset_wobble(path_xy: np.ndarray, setpoint_xy_m) -> tuple[float, float]:
+    """(offset, wobble) of a hold: distance from the setpoint to the mean position, RMS distance from that mean."""
+    q = np.asarray(path_xy, float).reshape(-1, 2)
+    rest = q.mean(axis=0)
+    offset = np.linalg.norm(rest - np.asarray(setpoint_xy_m, float))
+    wobble = np.sqrt(np.mean(np.sum((q - rest) ** 2, axis=1)))
+    return float(offset), float(wobble)
+
+
 def summarise(paths: list[np.ndarray], segments: list[Segment], settled: int = 0) -> dict:
     """Per-segment metrics and the pooled overall figures.
 
@@ -229,17 +238,23 @@ def summarise(paths: list[np.ndarray], segments: list[Segment], settled: int = 0
     also given over only the last ``settled`` steps of each segment
     (``settled_*``), as the paper scores its fault comparison ("the last 10
     seconds of stabilization"): how well the puck is held once it got there.
+    That hold is split in two: ``settled_offset_m``, the distance from the
+    setpoint to where the puck rests on average (a planner that parks it off
+    the setpoint), and ``settled_wobble_m``, the RMS distance from that resting
+    point (a planner that keeps it circling); both are means over segments.
     """
     if len(paths) != len(segments) or not segments:
         raise ValueError("evaluation: one path per segment is needed")
     per = []
     errs = []
+    held = []  # the scored positions of each segment
     for path, seg in zip(paths, segments, strict=True):
         m = segment_metrics(path, seg.setpoint_xy_m, seg.skip_steps)
         m["setpoint_xy_m"] = [float(seg.setpoint_xy_m[0]), float(seg.setpoint_xy_m[1])]
         per.append(m)
         p = np.asarray(path, float)[1 + seg.skip_steps :]
         errs.append(np.linalg.norm(p - np.asarray(seg.setpoint_xy_m), axis=1))
+        held.append(p)
     e = np.concatenate(errs)
     out = {
         "mse_m2": float(np.mean(e**2)),
@@ -258,4 +273,7 @@ def summarise(paths: list[np.ndarray], segments: list[Segment], settled: int = 0
             settled_std_error_m=float(np.std(tail)),
             settled_mse_m2=float(np.mean(tail**2)),
         )
+        pairs = zip(held, segments, strict=True)
+        holds = np.array([hold_offset_wobble(p[-settled:], seg.setpoint_xy_m) for p, seg in pairs])
+        out.update(settled_offset_m=float(holds[:, 0].mean()), settled_wobble_m=float(holds[:, 1].mean()))
     return out

@@ -138,4 +138,17 @@ def test_settled_metrics_score_only_the_end_of_each_setpoint():
     assert s["settled_mean_error_m"] == pytest.approx(0.01)
     assert s["settled_std_error_m"] == pytest.approx(0.0, abs=1e-12)
     assert s["mean_error_m"] > 0.03  # the headline figure still counts the approach
+    assert s["settled_offset_m"] == pytest.approx(0.01)  # parked 1 cm off
+    assert s["settled_wobble_m"] == pytest.approx(0.0, abs=1e-12)  # and still
     assert "settled_mean_error_m" not in ev.summarise([p], segs)
+
+
+def test_settled_hold_splits_into_offset_and_wobble():
+    # circling the setpoint at 2 cm: no offset, all wobble; the same circle 3 cm off: both
+    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    ring = 0.02 * np.stack([np.cos(t), np.sin(t)], axis=1)
+    segs = [ev.Segment((0.0, 0.0), 40, 0, None), ev.Segment((0.1, 0.0), 40, 0, None)]
+    start = np.zeros((1, 2))
+    s = ev.summarise([np.vstack([start, ring]), np.vstack([start, ring + [0.13, 0.0]])], segs, settled=40)
+    assert s["settled_offset_m"] == pytest.approx(0.015, abs=1e-9)  # (0 + 0.03) / 2
+    assert s["settled_wobble_m"] == pytest.approx(0.02, abs=1e-9)
