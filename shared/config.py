@@ -99,6 +99,9 @@ class RewardConfig(_Section):
     pos_scale: PosFloat = 5.0  # Eq. 2's factor 5: metres → ~[-1.2, 1.2]
     vel_scale: PosFloat = 5.0  # same normalisation for velocities (m/s → ~[-2, 2])
     eps: PosFloat = 0.5  # added to |Δx|+|Δy| (normalised) in Eq. 4: 0.5 ≈ 10 cm L1 distance (see shared/reward.py)
+    # how eps regularises Eq. 4's 1/(|Δx|+|Δy|): "add" divides by |Δx|+|Δy|+eps; "floor" by
+    # max(|Δx|+|Δy|, eps), the paper's term unchanged outside the eps ball and flat inside it
+    eps_mode: Literal["add", "floor"] = "add"
 
 
 class TaskConfig(_Section):

@@ -32,6 +32,13 @@ import numpy as np
 from shared.config import RewardConfig
 
 
+def action_denominator(l1, eps: float, mode: str = "add"):
+    """Eq. 4's |Δ̃x| + |Δ̃y| kept off zero: + eps ("add") or at least eps ("floor"); numpy or torch."""
+    if mode == "floor":
+        return l1.clip(min=eps) if hasattr(l1, "clip") else max(l1, eps)
+    return l1 + eps
+
+
 def reward_terms(puck_xy, puck_vel, setpoint_xy, action, cfg: RewardConfig = RewardConfig()):
     """(P, V, A) for arrays with a trailing dimension of 2."""
     puck_xy = np.asarray(puck_xy, dtype=float)
@@ -42,7 +49,8 @@ def reward_terms(puck_xy, puck_vel, setpoint_xy, action, cfg: RewardConfig = Rew
     vd = v[..., 0] * d[..., 0] + v[..., 1] * d[..., 1]
     dist2 = d[..., 0] ** 2 + d[..., 1] ** 2
     V = np.where(vd < 0, -dist2 * vd**2, 0.0)
-    A = -(a[..., 0] ** 2 + a[..., 1] ** 2) / (np.abs(d[..., 0]) + np.abs(d[..., 1]) + cfg.eps)
+    l1 = np.abs(d[..., 0]) + np.abs(d[..., 1])
+    A = -(a[..., 0] ** 2 + a[..., 1] ** 2) / action_denominator(l1, cfg.eps, cfg.eps_mode)
     return P, V, A
 
 

@@ -41,6 +41,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from shared.reward import action_denominator
+
 OBS_DIM = 9
 ACT_DIM = 2
 PRED_DIMS = 7  # dims 0..6 are predicted; 7, 8 (setpoint) are carried
@@ -140,7 +142,7 @@ class DynamicsModel(nn.Module):
 class RewardObjective:
     """Score rollouts by the task reward (``shared.reward``'s terms) plus a terminal value.
 
-    ``a, b, c, pos_scale, vel_scale, eps`` are ``RewardConfig``'s; ``gamma`` discounts
+    ``a, b, c, pos_scale, vel_scale, eps, eps_mode`` are ``RewardConfig``'s; ``gamma`` discounts
     the steps (the value head's γ, so the terminal Q continues the same sum).
     """
 
@@ -151,10 +153,12 @@ class RewardObjective:
     vel_scale: float
     eps: float
     gamma: float
+    eps_mode: str = "add"
 
     @classmethod
     def from_config(cls, reward, gamma: float) -> RewardObjective:
-        return cls(reward.a, reward.b, reward.c, reward.pos_scale, reward.vel_scale, reward.eps, float(gamma))
+        r = reward
+        return cls(r.a, r.b, r.c, r.pos_scale, r.vel_scale, r.eps, float(gamma), r.eps_mode)
 
     def reward(self, s: torch.Tensor, sp: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """r [n] of states s [n, ≥4] (x, y, ẋ, ẏ first), setpoint sp [2], actions u [n, 2].
@@ -166,7 +170,7 @@ class RewardObjective:
         dist2 = (d * d).sum(1)
         vd = (v * d).sum(1)
         away = (vd < 0).to(s.dtype)
-        act = (u * u).sum(1) / (d.abs().sum(1) + self.eps)
+        act = (u * u).sum(1) / action_denominator(d.abs().sum(1), self.eps, self.eps_mode)
         return -(self.a * dist2 + self.b * away * dist2 * vd * vd + self.c * act)
 
 

@@ -61,7 +61,8 @@ def test_fast_rollout_matches_model_step_by_step():
     torch.testing.assert_close(states3, states, rtol=1e-5, atol=1e-6)
 
 
-def test_reward_objective_scores_the_known_reward_plus_a_terminal_value():
+@pytest.mark.parametrize("eps_mode", ["add", "floor"])
+def test_reward_objective_scores_the_known_reward_plus_a_terminal_value(eps_mode):
     from services.learner.model import RewardObjective
     from shared.config import RewardConfig
     from shared.reward import reward
@@ -69,7 +70,7 @@ def test_reward_objective_scores_the_known_reward_plus_a_terminal_value():
     m = random_model(1)
     x0 = torch.tensor([0.12, -0.08, 0.1, 0.05, 0.01, -0.02, 0.0, 0.03, -0.04])
     u = torch.rand(16, 6, 2) * 2 - 1
-    cfg = RewardConfig()
+    cfg = RewardConfig(eps_mode=eps_mode, eps=0.8 if eps_mode == "floor" else 0.5)  # the floor is met on the way
     obj = RewardObjective.from_config(cfg, gamma=0.9)
     net = PlanNet.from_model(m, x0[7:9], torch.device("cpu"))
     engine = RolloutEngine(objective=obj)

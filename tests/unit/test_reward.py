@@ -39,6 +39,35 @@ def test_action_term_by_hand_with_epsilon():
     assert A0 == pytest.approx(-0.25 / CFG.eps)
 
 
+def test_action_term_with_an_eps_floor():
+    floor = RewardConfig(eps_mode="floor")
+    # outside the floor (|Δ̃x| + |Δ̃y| = 0.7 > 0.5) it is the paper's Eq. 4 exactly: no ε
+    _, _, A = reward_terms((0.08, -0.06), (0, 0), (0, 0), (0.5, -0.2), floor)
+    assert A == pytest.approx(-0.29 / 0.7)
+    # inside it the cost of an action no longer depends on where the puck is
+    inside = [reward_terms(p, (0, 0), (0, 0), (0.5, -0.2), floor)[2] for p in ((0, 0), (0.02, 0.01), (0.0, -0.09))]
+    assert inside == pytest.approx([-0.29 / 0.5] * 3)
+
+
+def _best_rest_distance(cfg: RewardConfig) -> float:
+    """Where along a diagonal a puck at rest earns most under a planner's jitter (seeded white actions)."""
+    jitter = np.random.default_rng(0).normal(0.0, 0.39, size=(4000, 2))  # E|a|² ≈ 0.3, as NN-MPPI in the sim
+    radii = np.linspace(0.0, 0.06, 121)
+    mean_r = [
+        reward(np.full((len(jitter), 2), r / np.sqrt(2)), np.zeros((len(jitter), 2)), (0, 0), jitter, cfg).mean()
+        for r in radii
+    ]
+    return float(radii[int(np.argmax(mean_r))])
+
+
+def test_with_a_jittering_planner_the_added_eps_pays_for_resting_off_the_setpoint_and_the_floor_does_not():
+    # "add": the action cost falls as the puck moves out faster than the position cost grows, so
+    # under steady jitter the best place to rest is ~2 cm off the setpoint
+    assert 0.015 < _best_rest_distance(CFG) < 0.025
+    # "floor": the action cost is flat near the setpoint, and the best place is the setpoint
+    assert _best_rest_distance(RewardConfig(eps_mode="floor")) == 0.0
+
+
 def test_full_reward_by_hand():
     r = reward((0.04, 0.0), (0.1, 0.0), (0.0, 0.0), (0.3, 0.4))
     P, V, A = -0.04, -(0.04 * 0.01), -(0.09 + 0.16) / (0.2 + 0.5)
