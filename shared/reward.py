@@ -19,10 +19,15 @@ as the position term across the plate (a·P ≈ −275 at a corner). With a smal
 (0.1 was tried) the action cost near the setpoint dwarfs the position cost of a
 few centimetres, and NN-MPPI learned to leave the puck resting in the static
 friction dead zone ~3 cm off the setpoint rather than pay for the tilt that
-moves it (sim, 10,000 steps: 5.2 cm evaluation error). A larger ε (1.0, with
-planner noise 0.5) brought NN-MPPI's resting point from 0.8-2.4 cm to 0.9-1.3
-cm off centre, but the puck then wobbled more about it, and the corner evaluation
-was no better (NN-MPPI, seeds 0-2: mean 4.02 cm against 3.28 cm at 0.5).
+moves it (sim, 10,000 steps: 5.2 cm evaluation error).
+
+Even at ε = 0.5, a planner that keeps jittering (E|a|² ≈ 0.3 for NN-MPPI here)
+earns most at rest about 2 cm off the setpoint: moving out, the action cost
+falls faster than the position cost grows. ``eps_mode = "floor"`` divides by
+max(|Δx|+|Δy|, ε) instead, Eq. 4 itself outside the ε ball and flat inside it,
+so the setpoint is the best place to rest. Tried on the centre task (README,
+Configuration), it centred the puck in training but did not improve the corner
+evaluation, so ``"add"`` stays the default.
 """
 
 from __future__ import annotations
