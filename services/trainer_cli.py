@@ -129,14 +129,9 @@ def _human(summary: dict) -> str:
     if "settled_mean_error_m" in ev:
         settled = (
             f"settled (last {ev['settled_s_steps']} steps) {100 * ev['settled_mean_error_m']:.2f} "
-            f"± {100 * ev['settled_std_error_m']:.2f} cm"
+            f"± {100 * ev['settled_std_error_m']:.2f} cm (rests {100 * ev['settled_offset_m']:.2f} cm off the "
+            f"setpoint, wobbles {100 * ev['settled_wobble_m']:.2f} cm RMS about it); "
         )
-        if "settled_offset_m" in ev:
-            settled += (
-                f" (rests {100 * ev['settled_offset_m']:.2f} cm off the setpoint, "
-                f"wobbles {100 * ev['settled_wobble_m']:.2f} cm RMS about it)"
-            )
-        settled += "; "
     return (
         f"{summary['algo']}/{summary['task']} seed {summary['seed']}: {summary['steps']} steps, "
         f"eval ({ev['protocol']}, {ev['n_segments']} setpoints) mean error {100 * ev['mean_error_m']:.2f} "

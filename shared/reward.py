@@ -38,10 +38,8 @@ from shared.config import RewardConfig
 
 
 def action_denominator(l1, eps: float, mode: str = "add"):
-    """Eq. 4's |Δ̃x| + |Δ̃y| kept off zero: + eps ("add") or at least eps ("floor"); numpy or torch."""
-    if mode == "floor":
-        return l1.clip(min=eps) if hasattr(l1, "clip") else max(l1, eps)
-    return l1 + eps
+    """Eq. 4's |Δ̃x| + |Δ̃y| (a numpy array or torch tensor) kept off zero: + eps ("add") or at least eps ("floor")."""
+    return l1.clip(min=eps) if mode == "floor" else l1 + eps
 
 
 def reward_terms(puck_xy, puck_vel, setpoint_xy, action, cfg: RewardConfig = RewardConfig()):
