@@ -261,6 +261,10 @@ class LearnerConfig(_Section):
     warmup_steps: NonNegInt = 0
     warmup_std: PosFloat = 0.6
     warmup_beta: UnitFloat = 0.9
+    # ... and bursts of the same random tilt, burst_steps long, every burst_every_steps steps
+    # all through training (0: none): each throws the puck out and the planner recovers it
+    burst_every_steps: NonNegInt = 0
+    burst_steps: NonNegInt = 20
     # NN-MPPI / MaxDiff
     samples: PosInt = 4096
     horizon: PosInt = 20
@@ -436,6 +440,12 @@ def _check(cfg: Config, where: str) -> None:
     if floor and (len(floor) != 9 or any(not (math.isfinite(f) and f >= 0) for f in floor)):
         raise ConfigError(
             f"{where}: `learner.obs_std_floor` must be 9 finite scales >= 0 (one per observation dim) or empty, got {list(floor)}"
+        )
+    lc = cfg.learner
+    if lc.burst_every_steps and not 0 < lc.burst_steps < lc.burst_every_steps:
+        raise ConfigError(
+            f"{where}: `learner.burst_steps` ({lc.burst_steps}) must be > 0 and below "
+            f"`learner.burst_every_steps` ({lc.burst_every_steps})"
         )
     if any(d < 0 or d >= 9 for d in cfg.learner.explore_dims):
         raise ConfigError(f"{where}: `learner.explore_dims` must index the 9-dim observation")

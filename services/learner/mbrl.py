@@ -29,7 +29,7 @@ from services.learner.maxdiff import MaxDiff
 from services.learner.model import PRED_DIMS, DynamicsModel, PlanNet, RewardObjective, RolloutEngine
 from services.learner.mppi import MPPI
 from services.learner.replay import ReplayBuffer, check_finite
-from services.learner.warmup import Warmup
+from services.learner.warmup import Warmup, burst_starts, random_phase
 from shared.config import LearnerConfig, RewardConfig
 
 
@@ -168,7 +168,10 @@ class ModelBasedAgent(Agent):
         self._act_thread = threading.get_ident()
         with self._act_lock:
             t0 = time.perf_counter()
-            if explore and self.steps_observed < self.cfg.warmup_steps:
+            c, n = self.cfg, self.steps_observed
+            if explore and random_phase(n, c.warmup_steps, c.burst_every_steps, c.burst_steps):
+                if burst_starts(n, c.warmup_steps, c.burst_every_steps):
+                    self.warmup.restart()
                 a = self.warmup.next()
                 self.last_plan_ms = (time.perf_counter() - t0) * 1e3
                 self.last_effective_samples = 0.0

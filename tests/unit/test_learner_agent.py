@@ -31,6 +31,7 @@ def cfg_for(algo, **over):
         "learner.sac_hidden": [32, 32],
         "learner.buffer_capacity": 500,
         "learner.warmup_steps": 0,  # these tests are about the planner; the warm-up has its own
+        "learner.burst_every_steps": 0,  # and so do the bursts
         "task.train_steps": 100,
     }
     base.update(over)
@@ -242,6 +243,35 @@ def test_warmup_drives_smooth_random_tilts_then_the_planner_takes_over(algo, tmp
     assert fresh.last_effective_samples >= 1.0
     agent.act(obs, explore=True)
     assert agent.last_effective_samples >= 1.0
+
+
+@pytest.mark.parametrize("algo", ["mppi", "maxdiff"])
+def test_bursts_of_random_tilt_interrupt_the_planner_in_training_only(algo):
+    cfg = cfg_for(algo, **{"learner.burst_every_steps": 20, "learner.burst_steps": 5})
+    agent = make_agent(cfg)
+    obs = START.copy()
+    planned = []
+    for _ in range(60):
+        a = agent.act(obs, explore=True)
+        planned.append(agent.last_effective_samples >= 1.0)
+        nxt, r = toy_step(obs, a)
+        agent.observe(obs, a, r, nxt)
+        obs = nxt
+    # steps 20-24 and 40-44 are random tilt (no plan behind them), every other step is planned
+    assert [i for i, p in enumerate(planned) if not p] == [20, 21, 22, 23, 24, 40, 41, 42, 43, 44]
+    # an evaluation step inside a burst's window (step 60 would start the third) still plans
+    assert agent.steps_observed == 60
+    agent.act(obs, explore=False)
+    assert agent.last_effective_samples >= 1.0
+
+
+def test_bad_burst_lengths_name_the_keys():
+    from shared.config import ConfigError
+
+    with pytest.raises(ConfigError, match="learner.burst_steps"):
+        cfg_for("mppi", **{"learner.burst_every_steps": 20, "learner.burst_steps": 20})
+    with pytest.raises(ConfigError, match="learner.burst_steps"):
+        cfg_for("mppi", **{"learner.burst_every_steps": 20, "learner.burst_steps": 0})
 
 
 def test_warmup_resumes_where_it_left_off(tmp_path):
