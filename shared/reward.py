@@ -25,9 +25,11 @@ Even at ε = 0.5, a planner that keeps jittering (E|a|² ≈ 0.3 for NN-MPPI her
 earns most at rest about 2 cm off the setpoint: moving out, the action cost
 falls faster than the position cost grows. ``eps_mode = "floor"`` divides by
 max(|Δx|+|Δy|, ε) instead, Eq. 4 itself outside the ε ball and flat inside it,
-so the setpoint is the best place to rest. Tried on the centre task (README,
-Configuration), it centred the puck in training but did not improve the corner
-evaluation, so ``"add"`` stays the default.
+so the setpoint is the best place to rest. Alone on the centre task it centred
+the puck in training but did not improve the corner evaluation (the puck then
+hardly left the middle); together with bursts of random tilt that keep throwing
+the puck out (``learner.burst_every_steps``) it did, and the centre preset uses
+both (README, Configuration). ``"add"`` stays the library default.
 """
 
 from __future__ import annotations

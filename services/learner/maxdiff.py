@@ -16,9 +16,10 @@ units α = 0.1 moves next to no weight and MaxDiff plans as NN-MPPI does. In
 steps 1,000-5,000 with the puck over 10 cm out were 3-9 % (5 seeds) against
 0-5 % in score units (3 seeds). Its corner evaluation was no better for it:
 3.99 ± 4.56 cm over 5 seeds (2.21 to 5.74 per seed) against 3.81 ± 4.52 over 3
-(bench/bench_learning.py). With the centre preset's planner noise σ = 0.5 it
-reached 2.40 cm on seeds 0-2 (NN-MPPI 3.28 cm), 3.32 cm on seeds 3-5 (NN-MPPI
-4.02 cm): 2.86 cm over the six (NN-MPPI 3.65 cm).
+(bench/bench_learning.py). With the planner noise σ = 0.5 it reached 2.40 cm on
+seeds 0-2 (NN-MPPI 3.28 cm), 3.32 cm on seeds 3-5 (NN-MPPI 4.02 cm): 2.86 cm over
+the six (NN-MPPI 3.65 cm). With the centre preset's floored action cost and bursts
+of random tilt on top (README, Configuration): 2.27 cm over the six (NN-MPPI 2.33).
 
 α comes per ``command(x0, alpha=...)`` (the supervisor schedules it by step);
 ``alpha=0`` is evaluation: plain MPPI. The horizon must exceed the number of
