@@ -29,7 +29,8 @@ so the setpoint is the best place to rest. Alone on the centre task it centred
 the puck in training but did not improve the corner evaluation (the puck then
 hardly left the middle); together with bursts of random tilt that keep throwing
 the puck out (``learner.burst_every_steps``) it did, and the centre preset uses
-both (README, Configuration). ``"add"`` stays the library default.
+both (README, Configuration), though the bursts with ``"add"`` did about as well
+on the three seeds tried. ``"add"`` stays the library default.
 """
 
 from __future__ import annotations
