@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from services.learner.factory import make_agent
-from shared.config import load_config, replace
+from shared.config import ConfigError, load_config, replace
 
 
 @pytest.fixture(autouse=True)
@@ -266,8 +266,6 @@ def test_bursts_of_random_tilt_interrupt_the_planner_in_training_only(algo):
 
 
 def test_bad_burst_lengths_name_the_keys():
-    from shared.config import ConfigError
-
     with pytest.raises(ConfigError, match="learner.burst_steps"):
         cfg_for("mppi", **{"learner.burst_every_steps": 20, "learner.burst_steps": 20})
     with pytest.raises(ConfigError, match="learner.burst_steps"):

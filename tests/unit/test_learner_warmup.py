@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from services.learner.warmup import Warmup
+from services.learner.warmup import Warmup, burst_starts, random_phase
 
 
 def test_stationary_spread_correlation_and_bounds():
@@ -32,8 +32,6 @@ def test_bad_parameters_are_clear_errors():
 
 
 def test_random_phase_is_the_warmup_then_a_burst_every_period():
-    from services.learner.warmup import burst_starts, random_phase
-
     steps = [s for s in range(1000) if random_phase(s, warmup_steps=100, burst_every=300, burst_steps=20)]
     assert steps == list(range(100)) + list(range(300, 320)) + list(range(600, 620)) + list(range(900, 920))
     assert [s for s in range(1000) if burst_starts(s, 100, 300)] == [300, 600, 900]
