@@ -12,15 +12,22 @@ has the same name, help, default and environment variable everywhere:
 
 Precedence, lowest first: preset < --config < --set < --connect/--rig/--zenoh-config
 (each given as an option or, when it is not, by its environment variable).
+
+A command takes them all as one parameter: ``opts: Options = BUS_OPTIONS`` (the six) or
+``= CONFIG_OPTIONS`` (the first three), under ``@common_options``, which puts the options in
+that parameter's place (so in its place in ``--help``) and hands the command an ``Options``;
+``opts.load()`` is then its Config.
 Every failure a user can cause (no router, bad config key, unknown preset)
 ends the command with one ``error: ...`` line and exit status 2.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any, NamedTuple, Optional
 
 import typer
 
@@ -48,6 +55,61 @@ ZenohConfigOpt = Annotated[
         "<identity>.json5 per process; applied before the project's own settings",
     ),
 ]
+
+
+class Options(NamedTuple):
+    """The common options one command was given (None: not given)."""
+
+    preset: str | None = None
+    config: Path | None = None
+    set_: list[str] | None = None
+    connect: list[str] | None = None
+    rig: str | None = None
+    zenoh_config: Path | None = None
+
+    def load(self, extra: dict[str, Any] | None = None):
+        """The Config these options name (``extra``: more keys, over ``--set``), or a clear error."""
+        return load(self.preset, self.config, self.set_, self.connect, self.rig, extra, self.zenoh_config)
+
+
+class _OptionSet(tuple):
+    """Which of the common options a command takes: the default that marks its ``Options`` parameter."""
+
+
+CONFIG_OPTIONS = _OptionSet(("preset", "config", "set_"))
+BUS_OPTIONS = _OptionSet((*CONFIG_OPTIONS, "connect", "rig", "zenoh_config"))
+_DECLARED = {
+    "preset": PresetOpt, "config": ConfigOpt, "set_": SetOpt,
+    "connect": ConnectOpt, "rig": RigOpt, "zenoh_config": ZenohConfigOpt,
+}
+
+
+def common_options(fn):
+    """Put the common options of ``fn``'s parameter whose default is ``CONFIG_OPTIONS`` or ``BUS_OPTIONS``
+    into its signature, in that parameter's place, and call ``fn`` with them gathered into an ``Options``
+    (under ``@app.command()``: typer reads the signature this gives it)."""
+    sig = inspect.signature(fn)
+    marked = [p for p in sig.parameters.values() if isinstance(p.default, _OptionSet)]
+    if len(marked) != 1:
+        raise TypeError(f"{fn.__name__} needs one parameter defaulting to CONFIG_OPTIONS or BUS_OPTIONS")
+    name, names = marked[0].name, marked[0].default
+    params = []
+    for p in sig.parameters.values():
+        if p.name == name:
+            params += [inspect.Parameter(n, p.kind, default=None, annotation=_DECLARED[n]) for n in names]
+        elif isinstance(p.annotation, str):  # typer needs the types themselves, as it resolves them
+            params.append(p.replace(annotation=eval(p.annotation, fn.__globals__)))
+        else:
+            params.append(p)
+
+    @functools.wraps(fn)
+    def command(**kw):
+        kw[name] = Options(**{n: kw.pop(n) for n in names})
+        return fn(**kw)
+
+    command.__signature__ = sig.replace(parameters=params)
+    command.__annotations__ = {p.name: p.annotation for p in params if p.annotation is not p.empty}
+    return command
 
 
 def fail(msg: str, code: int = 2):

@@ -14,21 +14,17 @@ from typing import Optional
 import typer
 
 from services import cliutil
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt
+from services.cliutil import BUS_OPTIONS, CONFIG_OPTIONS, Options, common_options
 from services.cliutil import fail as _fail
 from services.cliutil import stop_on_signals as _signals
 
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @common_options
     def actuation(
         port: str = typer.Option("", help="serial device of the servo bus (or the sim's --servo-link path)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         sim_clock: bool = typer.Option(
             False, "--sim-clock", help="time watchdogs on the sim's published clock"
         ),
@@ -40,7 +36,7 @@ def register(app: typer.Typer) -> None:
         from services.cliutil import setup_logging
         from shared.bus import BusError
 
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         setup_logging("info" if verbose else "warning")
         stop = threading.Event()
         _signals(stop)
@@ -58,14 +54,10 @@ def register(app: typer.Typer) -> None:
         raise typer.Exit(rc)
 
     @app.command()
+    @common_options
     def teleop(
         rate: float = typer.Option(20.0, help="publish rate (Hz)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
     ):
         """Publish roll/pitch commands from the keyboard (arrows/WASD, space levels, q quits) or stdin lines."""
         import time
@@ -76,7 +68,7 @@ def register(app: typer.Typer) -> None:
 
         if not rate > 0:
             _fail("--rate must be > 0")
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         stop = threading.Event()
         _signals(stop)
         session = cliutil.session(cfg, identity="teleop")
@@ -101,11 +93,10 @@ def register(app: typer.Typer) -> None:
     )
     app.add_typer(servo_app, name="servo")
 
-    def _servo_cfg(preset, config, set_):
-        return cliutil.load(preset, config, set_)
-
-    def _port_baud(cfg, port, baud):
-        return port or cfg.actuation.port, baud or cfg.actuation.baud
+    def _servo_bus(opts, port, baud):
+        """The config, and the port and line speed from the options (the config's where not given)."""
+        cfg = opts.load()
+        return cfg, port or cfg.actuation.port, baud or cfg.actuation.baud
 
     def _ids(cfg, ids):
         return list(ids) if ids else [s.id for s in cfg.actuation.servos]
@@ -123,12 +114,11 @@ def register(app: typer.Typer) -> None:
             _fail(str(e))
 
     @servo_app.command("scan")
+    @common_options
     def servo_scan(
         port: str = PortOpt,
         baud: list[int] = typer.Option([], "--baud", help="only these speeds (repeatable; default: all eight)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
+        opts: Options = CONFIG_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="one JSON object"),
     ):
         """Find every servo on the port: a broadcast ping at each baud rate (model, firmware)."""
@@ -136,7 +126,7 @@ def register(app: typer.Typer) -> None:
 
         from services.actuation import servo_tools as st
 
-        cfg = _servo_cfg(preset, config, set_)
+        cfg = opts.load()
         port = port or cfg.actuation.port
         bauds = [b for b in baud] or list(st.BAUD_RATES_BPS.values())
         for b in bauds:
@@ -163,13 +153,12 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(1)
 
     @servo_app.command("read")
+    @common_options
     def servo_read(
         port: str = PortOpt,
         baud: int = BaudOpt,
         ids: list[int] = IdsOpt,
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
+        opts: Options = CONFIG_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="one JSON object per servo, one per line"),
     ):
         """Position, current, voltage, temperature, hardware errors and torque of each servo (torque untouched)."""
@@ -177,8 +166,7 @@ def register(app: typer.Typer) -> None:
 
         from services.actuation import servo_tools as st
 
-        cfg = _servo_cfg(preset, config, set_)
-        port, baud = _port_baud(cfg, port, baud)
+        cfg, port, baud = _servo_bus(opts, port, baud)
         states = _run(lambda: st.read_servos(port, baud, _ids(cfg, ids)))
         for s in states:
             if as_json:
@@ -196,19 +184,17 @@ def register(app: typer.Typer) -> None:
     servo_app.add_typer(torque_app, name="torque")
 
     @torque_app.command("off")
+    @common_options
     def servo_torque_off(
         port: str = PortOpt,
         baud: int = BaudOpt,
         ids: list[int] = IdsOpt,
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
+        opts: Options = CONFIG_OPTIONS,
     ):
         """Torque off on every servo (each tried even if another fails): the plate goes limp."""
         from services.actuation import servo_tools as st
 
-        cfg = _servo_cfg(preset, config, set_)
-        port, baud = _port_baud(cfg, port, baud)
+        cfg, port, baud = _servo_bus(opts, port, baud)
         errors = _run(lambda: st.torque_off(port, baud, _ids(cfg, ids)))
         for e in errors:
             typer.echo(f"error: {e}", err=True)
@@ -217,42 +203,39 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"torque off: servos {', '.join(map(str, _ids(cfg, ids)))}")
 
     @servo_app.command("set-id")
+    @common_options
     def servo_set_id(
         old: int = typer.Argument(..., help="the servo's present ID (a new XM430: 1)"),
         new: int = typer.Argument(..., help="the ID it gets (1..6 for the struts, in strut order)"),
         port: str = PortOpt,
         baud: int = typer.Option(0, "--baud", help="its present line speed (a new XM430: 57600; default: the config's)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
+        opts: Options = CONFIG_OPTIONS,
     ):
         """Give one servo a new ID (stored in its EEPROM; torque off first). Connect servos one at a time."""
         from services.actuation import servo_tools as st
 
-        cfg = _servo_cfg(preset, config, set_)
-        port, baud = _port_baud(cfg, port, baud)
+        cfg, port, baud = _servo_bus(opts, port, baud)
         _run(lambda: st.set_id(port, baud, old, new))
         typer.echo(f"servo {old} is now ID {new} (at {baud} baud)")
 
     @servo_app.command("set-baud")
+    @common_options
     def servo_set_baud(
         new_baud: int = typer.Argument(..., help="the new line speed, bit/s (the rig: 1000000)"),
         port: str = PortOpt,
         baud: int = typer.Option(0, "--baud", help="their present line speed (new XM430s: 57600)"),
         ids: list[int] = IdsOpt,
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
+        opts: Options = CONFIG_OPTIONS,
     ):
         """Move servos to another baud rate (EEPROM; torque off first) and check they answer there."""
         from services.actuation import servo_tools as st
 
-        cfg = _servo_cfg(preset, config, set_)
-        port, baud = _port_baud(cfg, port, baud)
+        cfg, port, baud = _servo_bus(opts, port, baud)
         _run(lambda: st.set_baud(port, baud, _ids(cfg, ids), new_baud))
         typer.echo(f"servos {', '.join(map(str, _ids(cfg, ids)))} now at {new_baud} baud")
 
     @servo_app.command("neutral")
+    @common_options
     def servo_neutral(
         port: str = PortOpt,
         baud: int = BaudOpt,
@@ -260,9 +243,7 @@ def register(app: typer.Typer) -> None:
             None, "--write-config", help="write the neutral ticks into this TOML config (after confirmation)"
         ),
         yes: bool = typer.Option(False, "--yes", "-y", help="do not wait for Enter or ask before writing"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
+        opts: Options = CONFIG_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="print {id: ticks} as one JSON object"),
     ):
         """Torque off; level the plate by hand; the present positions become each servo's neutral ticks."""
@@ -272,8 +253,7 @@ def register(app: typer.Typer) -> None:
         from shared import configfile
         from shared.config import ConfigError
 
-        cfg = _servo_cfg(preset, config, set_)
-        port, baud = _port_baud(cfg, port, baud)
+        cfg, port, baud = _servo_bus(opts, port, baud)
         ids = _ids(cfg, [])
         errors = _run(lambda: st.torque_off(port, baud, ids))
         if errors:

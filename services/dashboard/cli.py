@@ -12,30 +12,26 @@ from __future__ import annotations
 
 import typer
 
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt, fail
+from services import cliutil
+from services.cliutil import BUS_OPTIONS, Options, common_options, fail
 
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @common_options
     def dashboard(
         port: int = typer.Option(8765, help="HTTP port of the page"),
         host: str = typer.Option("127.0.0.1", help="address to bind (0.0.0.0: every interface; give --token)"),
         token: str = typer.Option("", help="if set, the page is http://HOST:PORT/?token=TOKEN and nothing else"),
         fps: float = typer.Option(15.0, help="page updates (snapshot and camera frame) per second"),
         frame_width: int = typer.Option(640, help="camera frames are scaled down to this width for the page"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         log_level: str = typer.Option("info", help="debug | info | warning | error"),
     ):
         """Serve a live page of the run: camera with detections, plate, error and reward, health, run controls."""
         import logging
         import threading
 
-        from services import cliutil
         from services.dashboard.service import Dashboard, serve
         from shared.bus import declare_alive
 
@@ -47,7 +43,7 @@ def register(app: typer.Typer) -> None:
             fail("--frame-width must be >= 16")
         cliutil.setup_logging(log_level)
         log = logging.getLogger("softstewart.dashboard")
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         stop = threading.Event()
         cliutil.stop_on_signals(stop)
         sess = cliutil.session(cfg)

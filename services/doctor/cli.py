@@ -10,23 +10,19 @@ from typing import Optional
 import typer
 
 from services import cliutil
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt
+from services.cliutil import BUS_OPTIONS, Options, common_options
 
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @common_options
     def doctor(
         port: str = typer.Option("", "--port", help="servo bus device (default: the config's actuation.port)"),
         camera: Optional[str] = typer.Option(None, "--camera", help="camera source (default: the config's camera.source)"),
         skip: str = typer.Option("", "--skip", help="checks to leave out, comma-separated: " + ", ".join(
             ["port", "latency", "servos", "router", "camera", "calibration", "tags", "clocks", "torch"])),
         seconds: float = typer.Option(3.0, "--seconds", help="how long to watch the camera"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="one JSON object per check, one per line"),
     ):
         """Check the set-up: serial port and permission, latency timer, servos at their IDs and baud, camera,
@@ -40,12 +36,12 @@ def register(app: typer.Typer) -> None:
         skipped = {s.strip() for s in skip.split(",") if s.strip()}
         if skipped - known:
             cliutil.fail(f"unknown check(s) {', '.join(sorted(skipped - known))}; known: {', '.join(k for k, _ in CHECKS)}")
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         ctx = Context(
             cfg,
             port or cfg.actuation.port,
             camera or cfg.camera.source,
-            base_dir=config.parent if config else None,
+            base_dir=opts.config.parent if opts.config else None,
             frames_s=seconds,
             servo_timeout_ms=cfg.actuation.status_timeout_ms,
         )

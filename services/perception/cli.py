@@ -14,19 +14,15 @@ from typing import Optional
 import typer
 
 from services import cliutil
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt
+from services.cliutil import BUS_OPTIONS, Options, common_options
 from services.cliutil import fail as _fail
 
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @common_options
     def perception(
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         source: Optional[str] = typer.Option(
             None, help="zenoh | opencv:INDEX | opencv:PATH (default: camera.source)"
         ),
@@ -60,14 +56,14 @@ def register(app: typer.Typer) -> None:
 
         setup_logging("info")
         cv2.setNumThreads(1)  # one core: OpenCV's pool only adds contention next to the detector
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         rig_name = cfg.bus.rig
         src = source or cfg.camera.source
         camera = None
         try:
             topic("state").key(rig_name)
             kind, _ = parse_source(src)
-            intr = intrinsics(cfg.camera, base_dir=config.parent if config else None)
+            intr = intrinsics(cfg.camera, base_dir=opts.config.parent if opts.config else None)
             if publish_frames < 0:
                 raise ValueError("--publish-frames must be >= 0")
             if publish_frames and kind == "zenoh":
@@ -147,6 +143,7 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"{out}: {sx}x{sy} squares of {square_mm} mm, markers {marker_mm} mm, {dictionary}, {dpi} dpi")
 
     @cal_app.command("camera")
+    @common_options
     def calibrate_camera(
         images: Optional[Path] = typer.Option(None, "--images", help="a folder of board images (png/jpg) instead of live"),
         source: Optional[str] = typer.Option(None, help="live camera: opencv:INDEX | zenoh (default: camera.source)"),
@@ -161,12 +158,7 @@ def register(app: typer.Typer) -> None:
         write_config: Optional[Path] = typer.Option(
             None, "--write-config", help="also set camera.calibration_file (and the resolution) in this TOML config"
         ),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="print the result as one JSON object"),
     ):
         """Calibrate the camera from a ChArUco board: prints the reprojection error, writes the intrinsics file."""
@@ -181,7 +173,7 @@ def register(app: typer.Typer) -> None:
         from shared import configfile
         from shared.config import ConfigError
 
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         try:
             sx, sy = (int(v) for v in squares.lower().split("x"))
         except ValueError:
@@ -228,6 +220,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"camera.calibration_file = {rel} written into {write_config}", err=True)
 
     @cal_app.command("plate")
+    @common_options
     def calibrate_plate(
         source: Optional[str] = typer.Option(None, help="zenoh | opencv:INDEX (default: camera.source)"),
         frames: int = typer.Option(30, help="frames to average"),
@@ -236,12 +229,7 @@ def register(app: typer.Typer) -> None:
             None, "--write-config", help="write the tag offsets into this TOML config (after confirmation)"
         ),
         yes: bool = typer.Option(False, "--yes", "-y", help="write without asking"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="print the result as one JSON object"),
     ):
         """With the plate at rest (level, neutral): the tags' poses, the plate's roll/pitch/yaw, the tag offsets."""
@@ -255,10 +243,10 @@ def register(app: typer.Typer) -> None:
         from shared.config import ConfigError
         from shared.kinematics import neutral_plate_height_m
 
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         cam = cfg.camera
         try:
-            intr = intrinsics(cam, base_dir=config.parent if config else None)
+            intr = intrinsics(cam, base_dir=opts.config.parent if opts.config else None)
             top, base = _tag_sightings(cfg, intr, source or cam.source, frames, timeout_s)
             cal = plate_calibration(top, base, cam, neutral_plate_height_m(cfg.geometry, cfg.actuation.servos))
         except (ValueError, CameraError) as e:  # CalibrationError and CalibrateError are ValueErrors

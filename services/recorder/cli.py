@@ -14,7 +14,8 @@ from typing import Optional
 
 import typer
 
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt, fail
+from services import cliutil
+from services.cliutil import BUS_OPTIONS, Options, common_options, fail
 
 
 def free_path(path: Path) -> Path:
@@ -29,18 +30,14 @@ def free_path(path: Path) -> Path:
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @common_options
     def record(
         topics: Optional[list[str]] = typer.Argument(None, help="topic names (default: every topic)"),
         output: Path = typer.Option(..., "-o", "--output", help="the MCAP file to write"),
         seconds: float = typer.Option(0.0, help="stop after this many seconds (0: until SIGINT/SIGTERM)"),
         frames: str = typer.Option("raw", help="camera frames as raw (foxglove.RawImage, zstd chunks; cheap) | "
                                                "png (foxglove.CompressedImage; smaller, costly at 60 Hz)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         log_level: str = typer.Option("info", help="debug | info | warning | error"),
     ):
         """Record bus topics into an MCAP file (JSON with schemas; camera frames as lossless Foxglove images)."""
@@ -48,7 +45,6 @@ def register(app: typer.Typer) -> None:
         import threading
         import time
 
-        from services import cliutil
         from services.recorder.service import Recorder
         from shared.topics import TOPICS
 
@@ -65,7 +61,7 @@ def register(app: typer.Typer) -> None:
         if not output.parent.is_dir():
             fail(f"no directory {output.parent} for {output.name}")
         path = free_path(output)
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         stop = threading.Event()
         cliutil.stop_on_signals(stop)
         sess = cliutil.session(cfg)
@@ -82,25 +78,20 @@ def register(app: typer.Typer) -> None:
                  f"; dropped {json.dumps(dropped)} ({rec.last_error})" if dropped else "")
 
     @app.command()
+    @common_options
     def replay(
         path: Path = typer.Argument(..., help="an MCAP file written by `softstewart record`"),
         topics: Optional[list[str]] = typer.Argument(None, help="only these topics (default: all recorded)"),
         speed: float = typer.Option(1.0, help="pace: 1 as recorded, 2 twice as fast"),
         keep_stamps: bool = typer.Option(False, help="publish the recorded stamps (default: moved to now)"),
         identity: str = typer.Option("cli", help="the lab profile identity to publish as (frames are the sim's)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         log_level: str = typer.Option("info", help="debug | info | warning | error"),
     ):
         """Put a recording back on the bus at its own pace (e.g. frames, for perception or a new learner)."""
         import logging
         import threading
 
-        from services import cliutil
         from services.recorder.service import replay as run_replay
         from shared.topics import TOPICS
 
@@ -113,7 +104,7 @@ def register(app: typer.Typer) -> None:
         unknown = [n for n in (topics or []) if n not in TOPICS]
         if unknown:
             fail(f"unknown topic(s) {', '.join(unknown)}; known: {', '.join(sorted(TOPICS))}")
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         stop = threading.Event()
         cliutil.stop_on_signals(stop)
         sess = cliutil.session(cfg, identity=identity)

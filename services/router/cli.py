@@ -17,7 +17,15 @@ from pathlib import Path
 import typer
 
 from services import cliutil
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt
+from services.cliutil import (
+    BUS_OPTIONS,
+    ConfigOpt,
+    Options,
+    PresetOpt,
+    SetOpt,
+    ZenohConfigOpt,
+    common_options,
+)
 from services.cliutil import fail as _fail
 from services.cliutil import stop_on_signals as wait_for_signal
 
@@ -102,16 +110,12 @@ def register(app: typer.Typer) -> None:
             typer.echo("    " + ", ".join(f"{k}: {v}" for k, v in r["fields"].items()))
 
     @app.command()
+    @common_options
     def echo(
         name: str = typer.Argument(..., help="topic name (see `softstewart topics`)"),
         count: int = typer.Option(0, help="stop after N messages (0: until Ctrl-C)"),
         timeout: float = typer.Option(0.0, help="give up after this many seconds (0: never)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
     ):
         """Print decoded messages of a topic as JSON lines."""
         import queue
@@ -123,7 +127,7 @@ def register(app: typer.Typer) -> None:
         q: queue.Queue = queue.Queue(maxsize=10_000)
         stop = threading.Event()
         wait_for_signal(stop)
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         rig = cfg.bus.rig
         session = cliutil.session(cfg)
         with session:
@@ -145,23 +149,19 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(1)
 
     @app.command()
+    @common_options
     def hz(
         name: str = typer.Argument(..., help="topic name"),
         seconds: float = typer.Option(3.0, help="measurement window"),
         json_out: bool = typer.Option(False, "--json", help='print {"topic", "hz", "count"}'),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
     ):
         """Measure a topic's message rate over a window."""
         from shared.bus import Subscriber
 
         _topic(name)
         stamps: list[float] = []
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         rig = cfg.bus.rig
         session = cliutil.session(cfg)
         with session:
@@ -176,6 +176,7 @@ def register(app: typer.Typer) -> None:
         )
 
     @app.command()
+    @common_options
     def pub(
         name: str = typer.Argument(..., help="topic name"),
         message: str = typer.Argument(..., help="message as JSON, e.g. '{\"action\": [0.2, 0.0]}'"),
@@ -184,12 +185,7 @@ def register(app: typer.Typer) -> None:
         identity: str = typer.Option(
             "cli", help="identity to publish as (its file in a lab profile), e.g. teleop for commands"
         ),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
     ):
         """Publish a message given as JSON, validated against the topic's schema (seq/stamp_ns filled in)."""
         import msgspec
@@ -207,7 +203,7 @@ def register(app: typer.Typer) -> None:
             _fail(f"message does not fit {t.type.__name__}: {e}")
         stop = threading.Event()
         wait_for_signal(stop)
-        cfg = cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
+        cfg = opts.load()
         rig = cfg.bus.rig
         session = cliutil.session(cfg, identity=identity)
         with session:

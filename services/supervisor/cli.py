@@ -23,13 +23,18 @@ from typing import Optional
 import typer
 
 from services import cliutil
-from services.cliutil import ConfigOpt, ConnectOpt, PresetOpt, RigOpt, SetOpt, ZenohConfigOpt, fail
+from services.cliutil import (
+    BUS_OPTIONS,
+    ConfigOpt,
+    ConnectOpt,
+    Options,
+    RigOpt,
+    SetOpt,
+    ZenohConfigOpt,
+    common_options,
+    fail,
+)
 from shared.topics import SERVICE_TOPICS
-
-
-def _bus(connect, rig, zenoh_config, preset=None, config=None, set_=None):
-    """The bus settings of a command that only talks to the supervisor (the default preset's, overridden)."""
-    return cliutil.load(preset, config, set_, connect, rig, zenoh_config=zenoh_config)
 
 
 def _rpc(cfg, payload: dict, timeout_s: float = 3.0) -> dict:
@@ -63,13 +68,9 @@ def _print(rep: dict, as_json: bool, keys=("run_id", "state", "step")) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command()
+    @common_options
     def supervisor(
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         runs_dir: Optional[Path] = typer.Option(None, help="where run directories go (supervisor.runs_dir)"),
         lab: bool = typer.Option(False, help="lab rig: ask the operator to place the puck (no sim releases)"),
         log_level: str = typer.Option("info", help="debug | info | warning | error"),
@@ -80,7 +81,7 @@ def register(app: typer.Typer) -> None:
 
         cliutil.setup_logging(log_level)
         extra = {"supervisor.runs_dir": str(runs_dir)} if runs_dir is not None else None
-        cfg = cliutil.load(preset, config, set_, connect, rig, extra, zenoh_config)
+        cfg = opts.load(extra)
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
@@ -123,7 +124,8 @@ def register(app: typer.Typer) -> None:
         from services.cliutil import parse_sets
         from services.supervisor.controls import ControlError, start_request
 
-        bus = _bus(connect, rig, zenoh_config)  # the run's --preset/--config/--set go to the supervisor
+        # the run's --preset/--config/--set go to the supervisor; the bus settings are the default preset's
+        bus = cliutil.load(connect=connect, rig=rig, zenoh_config=zenoh_config)
 
         try:
             req = start_request(algo, task, preset, None, run_id, eval_steps)
@@ -144,17 +146,13 @@ def register(app: typer.Typer) -> None:
         _print(_rpc(bus, req), as_json, keys=("run_id", "state", "step", "dir"))
 
     def _control(op: str):
+        @common_options
         def command(
             run_id: Optional[str] = typer.Option(None, help="the run (default: the current one)"),
-            preset: PresetOpt = None,
-            config: ConfigOpt = None,
-            set_: SetOpt = None,
-            connect: ConnectOpt = None,
-            rig: RigOpt = None,
-            zenoh_config: ZenohConfigOpt = None,
+            opts: Options = BUS_OPTIONS,
             as_json: bool = typer.Option(False, "--json", help="print the reply as one JSON object"),
         ):
-            bus = _bus(connect, rig, zenoh_config, preset, config, set_)
+            bus = opts.load()
             _print(_rpc(bus, {"op": op, "run_id": run_id}), as_json)
 
         command.__doc__ = {
@@ -169,14 +167,10 @@ def register(app: typer.Typer) -> None:
         run_app.command(_op)(_control(_op))
 
     @app.command()
+    @common_options
     def fault(
         kind: str = typer.Argument(..., help="buckle (→ actuation) | cut | wear (→ sim) | clear"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         as_json: bool = typer.Option(False, "--json"),
     ):
         """Inject a fault now (recorded in the run): buckle or cut three HSAs, or wear all six (sim)."""
@@ -186,33 +180,25 @@ def register(app: typer.Typer) -> None:
             req = fault_request(kind)
         except ControlError as e:
             fail(str(e))
-        bus = _bus(connect, rig, zenoh_config, preset, config, set_)
+        bus = opts.load()
         _print(_rpc(bus, req), as_json, keys=("fault", "step"))
 
     @app.command("eval")
+    @common_options
     def eval_(
         run_id: Optional[str] = typer.Option(None, help="the run (default: the current one)"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         as_json: bool = typer.Option(False, "--json"),
     ):
         """Run the task's evaluation protocol now (no learning, no exploration); training resumes after."""
-        bus = _bus(connect, rig, zenoh_config, preset, config, set_)
+        bus = opts.load()
         _print(_rpc(bus, {"op": "eval", "run_id": run_id}), as_json)
 
     @app.command()
+    @common_options
     def status(
         seconds: float = typer.Option(1.0, help="how long to measure topic rates"),
-        preset: PresetOpt = None,
-        config: ConfigOpt = None,
-        set_: SetOpt = None,
-        connect: ConnectOpt = None,
-        rig: RigOpt = None,
-        zenoh_config: ZenohConfigOpt = None,
+        opts: Options = BUS_OPTIONS,
         as_json: bool = typer.Option(False, "--json", help="one JSON object, one entry per service"),
     ):
         """Every service: alive (liveliness), rate of its main topic, last error it reported."""
@@ -221,7 +207,7 @@ def register(app: typer.Typer) -> None:
 
         if seconds <= 0:
             fail("--seconds must be > 0")
-        bus = _bus(connect, rig, zenoh_config, preset, config, set_)
+        bus = opts.load()
         rig, connect = bus.bus.rig, list(bus.bus.connect)
         sess = cliutil.session(bus)
         with sess:
