@@ -12,6 +12,7 @@ never raised into the callback.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import threading
@@ -288,6 +289,38 @@ def request(session: zenoh.Session, key: str, payload: dict, timeout_s: float = 
             return json.loads(reply.ok.payload.to_bytes())
         raise BusError(f"{key}: error reply {reply.err.payload.to_bytes()!r}")
     raise BusError(f"no answer from {key} within {timeout_s:.1f} s (is the service running?)")
+
+
+def answer_requests(
+    queryable,
+    handle: Callable[[dict], dict],
+    log: logging.Logger,
+    refused: tuple[type[Exception], ...] = (ValueError,),
+) -> None:
+    """Answer every query waiting on ``queryable`` (``request``'s other end) without blocking.
+
+    A query's payload, a JSON object, goes to ``handle``; the reply is ``{"ok": True, **handle(req)}``,
+    or ``{"ok": False, "error": why}`` for a payload that is no JSON object or a request ``handle``
+    refuses by raising one of ``refused``. Any other exception is logged and answered as an internal
+    error: a bad request never takes the caller's loop down.
+    """
+    while (q := queryable.try_recv()) is not None:
+        try:
+            try:
+                req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+                if not isinstance(req, dict):
+                    raise ValueError("a request is a JSON object with an 'op'")
+                rep = {"ok": True, **handle(req)}
+            except (json.JSONDecodeError, *refused) as e:
+                rep = {"ok": False, "error": str(e)}
+            except Exception as e:
+                log.exception("request failed")
+                rep = {"ok": False, "error": f"internal error: {e!r}"}
+            q.reply(q.key_expr, json.dumps(rep, default=str).encode())
+        except Exception:  # the reply itself failed (a closing session, say)
+            log.exception("cannot answer a request")
+        finally:
+            q.drop()
 
 
 def encode(msg: schemas.Msg) -> bytes:

@@ -709,33 +709,21 @@ class LearnerService:
         """``{"op": "commands", "run_id", "after_stamp_ns"}``: the commands sent for that run after that stamp
         (oldest first: each its wire form as JSON, the observation it was computed from and its phase),
         for a supervisor that missed them."""
-        import json
+        from shared.bus import answer_requests
 
+        answer_requests(self.queryable, self._commands_after, log, refused=(ValueError, TypeError))
+
+    def _commands_after(self, req: dict) -> dict:
         import msgspec
 
-        while True:
-            q = self.queryable.try_recv()
-            if q is None:
-                return
-            try:
-                try:
-                    req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
-                    if not isinstance(req, dict) or req.get("op") != "commands":
-                        raise ValueError("the learner answers only {\"op\": \"commands\", \"run_id\", "
-                                         "\"after_stamp_ns\"}")
-                    run_id, after = str(req.get("run_id", "")), int(req.get("after_stamp_ns", 0))
-                    held = [{"command": msgspec.to_builtins(c), "obs": obs, "phase": phase}
-                            for c, obs, phase in list(self.sent) if c.run_id == run_id and c.stamp_ns > after]
-                    rep = {"ok": True, "run_id": run_id, "sender": self.identity, "commands": held,
-                           "complete": len(self.sent) < (self.sent.maxlen or 0) or
-                           (bool(self.sent) and self.sent[0][0].stamp_ns <= after)}
-                except (ValueError, TypeError) as e:
-                    rep = {"ok": False, "error": str(e)}
-                q.reply(q.key_expr, json.dumps(rep).encode())
-            except Exception:  # a bad query never takes the control loop down
-                log.exception("learner query failed")
-            finally:
-                q.drop()
+        if req.get("op") != "commands":
+            raise ValueError("the learner answers only {\"op\": \"commands\", \"run_id\", \"after_stamp_ns\"}")
+        run_id, after = str(req.get("run_id", "")), int(req.get("after_stamp_ns", 0))
+        held = [{"command": msgspec.to_builtins(c), "obs": obs, "phase": phase}
+                for c, obs, phase in list(self.sent) if c.run_id == run_id and c.stamp_ns > after]
+        return {"run_id": run_id, "sender": self.identity, "commands": held,
+                "complete": len(self.sent) < (self.sent.maxlen or 0) or
+                (bool(self.sent) and self.sent[0][0].stamp_ns <= after)}
 
     def _fail_once(self, msg: str) -> None:
         if msg != self.last_error:

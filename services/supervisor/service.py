@@ -528,26 +528,17 @@ class SupervisorService:
 
     # -- requests --------------------------------------------------------------------------------
     def _handle_queries(self) -> None:
-        while True:
-            q = self.queryable.try_recv()
-            if q is None:
-                return
-            try:
-                try:
-                    req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
-                    if not isinstance(req, dict):
-                        raise RequestError("a request is a JSON object with an 'op'")
-                    rep = {"ok": True, **self.handle(req)}
-                except (RequestError, LifecycleError, ValueError, FileExistsError) as e:
-                    rep = {"ok": False, "error": str(e)}
-                except OSError as e:  # a full disk, say, while making a run directory
-                    rep = {"ok": False, "error": f"cannot write the run's records: {e}"}
-                except Exception as e:  # never let a bad request kill the supervisor
-                    log.exception("request failed")
-                    rep = {"ok": False, "error": f"internal error: {e!r}"}
-                q.reply(q.key_expr, json.dumps(rep, default=str).encode())
-            finally:
-                q.drop()
+        from shared.bus import answer_requests
+
+        answer_requests(self.queryable, self._handle_request, log, refused=(ValueError, FileExistsError))
+
+    def _handle_request(self, req: dict) -> dict[str, Any]:
+        try:
+            return self.handle(req)
+        except FileExistsError:
+            raise
+        except OSError as e:  # a full disk, say, while making a run directory
+            raise RequestError(f"cannot write the run's records: {e}") from e
 
     def _check_run_id(self, req: dict) -> Lifecycle:
         rid = req.get("run_id")
@@ -648,14 +639,7 @@ class SupervisorService:
         run.restore(prog["step"], prog["train_step"], prog["faults"])
         recorder = RunRecorder(cfg.supervisor.runs_dir, run_id, cfg, prog["meta"], resume=True)
         recorder.update_meta(status="running", continued_utc=time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()))
-        self._close_recorder()
-        self.run, self.recorder = run, recorder
-        self._disk_held = False
-        self.step_gate = StepGate(run_id)
-        self.assembler = TransitionAssembler(cfg.reward)
-        self._pending_fault_step = {}
-        for name in self.watchdog.lost:
-            run.pause(f"service:{name}")
+        self._adopt(run, recorder, cfg)
         self._event("continue", {"step": prog["step"], "train_step": prog["train_step"]})
         self._apply(run.start())
         # the learner acted on until it saw no fresh Schedule: those steps are recorded now, not skipped
@@ -667,6 +651,18 @@ class SupervisorService:
         log.info("run %s continued at step %d (training step %d)", run_id, run.step, run.train_step)
         return {"run_id": run_id, "dir": str(recorder.dir), "state": run.phase, "step": run.step,
                 "train_step": run.train_step}
+
+    def _adopt(self, run: Lifecycle, recorder: RunRecorder, cfg) -> None:
+        """Make ``run`` (its records in ``recorder``) the current run, with fresh step and transition state."""
+        self._close_recorder()
+        self.run, self.recorder = run, recorder
+        self._disk_held = False
+        self.step_gate = StepGate(run.run_id)
+        self.assembler = TransitionAssembler(cfg.reward)
+        self._pending_fault_step = {}
+        # services already missing pause the run from its first step
+        for name in self.watchdog.lost:
+            run.pause(f"service:{name}")
 
     def run_dir(self, run_id: str) -> Path:
         return Path(self.cfg.supervisor.runs_dir) / run_id
@@ -698,15 +694,7 @@ class SupervisorService:
             "algo": cfg.learner.algo, "task": cfg.task.name, "preset": cfg.preset, "rig": self.rig,
             "eval_steps_per_setpoint": eval_steps, "request": {k: v for k, v in req.items() if k != "op"},
         })
-        self._close_recorder()
-        self.run, self.recorder = run, recorder
-        self._disk_held = False
-        self.step_gate = StepGate(run_id)
-        self.assembler = TransitionAssembler(cfg.reward)
-        self._pending_fault_step = {}
-        # services already missing pause the run from its first step
-        for name in self.watchdog.lost:
-            run.pause(f"service:{name}")
+        self._adopt(run, recorder, cfg)
         self._apply(run.start())
         self._publish_schedule()
         log.info("run %s started (%s, %s) in %s", run_id, cfg.learner.algo, cfg.task.name, recorder.dir)

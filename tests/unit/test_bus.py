@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import logging
+import threading
 import time
 
 import pytest
@@ -64,3 +67,42 @@ def test_publisher_refuses_the_wrong_type(sessions):
 def test_no_router_is_a_clear_error():
     with pytest.raises(bus.BusError, match="cannot reach a zenoh router"):
         bus.open_session(connect=(f"tcp/127.0.0.1:{free_port()}",))
+
+
+def test_requests_get_their_answer_and_bad_ones_a_refusal_without_stopping_the_answers(sessions, caplog):
+    a, b = sessions
+    key = "softstewart/t4/rpc"
+
+    def handle(req):
+        if req.get("op") == "boom":
+            raise RuntimeError("a bug")
+        if req.get("op") != "echo":
+            raise ValueError(f"unknown op {req.get('op')!r}")
+        return {"x": req.get("x")}
+
+    queryable = a.declare_queryable(key)
+    stop = threading.Event()
+
+    def serve():
+        while not stop.is_set():
+            bus.answer_requests(queryable, handle, logging.getLogger("test.rpc"))
+            time.sleep(0.01)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        time.sleep(0.3)
+        assert bus.request(b, key, {"op": "echo", "x": [1, 2]}, timeout_s=3.0) == {"ok": True, "x": [1, 2]}
+        assert bus.request(b, key, {"op": "nope"}, timeout_s=3.0) == {"ok": False, "error": "unknown op 'nope'"}
+        rep = bus.request(b, key, [1, 2], timeout_s=3.0)
+        assert rep["ok"] is False and "JSON object" in rep["error"]
+        garbage = next(iter(b.get(key, payload=b"{not json", timeout=3.0)))
+        assert json.loads(garbage.ok.payload.to_bytes())["ok"] is False
+        with caplog.at_level(logging.ERROR, logger="test.rpc"):
+            rep = bus.request(b, key, {"op": "boom"}, timeout_s=3.0)
+        assert rep["ok"] is False and "internal error" in rep["error"] and "a bug" in caplog.text
+        assert bus.request(b, key, {"op": "echo", "x": 3}, timeout_s=3.0) == {"ok": True, "x": 3}  # still answering
+    finally:
+        stop.set()
+        t.join(5)
+        queryable.undeclare()
