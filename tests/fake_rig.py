@@ -95,21 +95,31 @@ def start_supervised_pd_stack(procs, router: str, runs_dir):
     return learner, rig
 
 
-def wait_status(session, procs, pred, timeout_s: float, what: str) -> dict:
-    """Poll the supervisor's status (rig "sim") until ``pred(status)``; a clear failure with every log otherwise."""
-    import time
+class SupervisorClient:
+    """A test's requests to the supervisor of rig "sim" over ``session``; a wait that fails shows every log."""
 
-    from shared.bus import request
-    from shared.topics import query_key
+    def __init__(self, session, procs):
+        self.session, self.procs = session, procs
 
-    deadline = time.monotonic() + timeout_s
-    st: dict = {}
-    while time.monotonic() < deadline:
-        try:
-            st = request(session, query_key("sim"), {"op": "status"}, timeout_s=3.0)
-        except Exception:
-            st = {}
-        if st and pred(st):
-            return st
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}: {st}\n{procs.dump()}")
+    def request(self, payload: dict, timeout_s: float = 5.0) -> dict:
+        from shared.bus import request
+        from shared.topics import query_key
+
+        return request(self.session, query_key("sim"), payload, timeout_s=timeout_s)
+
+    def status(self) -> dict:
+        return self.request({"op": "status"}, timeout_s=3.0)
+
+    def wait(self, pred, timeout_s: float, what: str) -> dict:
+        """Poll the status until ``pred(status)``; a clear failure with every process's log otherwise."""
+        deadline = time.monotonic() + timeout_s
+        st: dict = {}
+        while time.monotonic() < deadline:
+            try:
+                st = self.status()
+            except Exception:
+                st = {}
+            if st and pred(st):
+                return st
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {what}: {st}\n{self.procs.dump()}")

@@ -14,35 +14,29 @@ import time
 
 import pytest
 
-from tests.fake_rig import start_supervised_pd_stack, wait_status
+from tests.fake_rig import SupervisorClient, start_supervised_pd_stack
 
 pytestmark = [pytest.mark.timeout(150)]
 
 
 def test_forged_commands_schedules_and_liveliness_do_no_harm(router, procs, tmp_path):
     from shared import schemas as sc
-    from shared.bus import Publisher, Subscriber, declare_alive, open_session, request
-    from shared.topics import query_key
+    from shared.bus import Publisher, Subscriber, declare_alive, open_session
 
     learner, rig = start_supervised_pd_stack(procs, router, tmp_path)
     with open_session(connect=[router]) as s:
-        def status():
-            return request(s, query_key("sim"), {"op": "status"}, timeout_s=3.0)
-
-        def wait(pred, timeout_s, what):
-            return wait_status(s, procs, pred, timeout_s, what)
-
-        wait(lambda st: st["state"] == "idle", 30, "the supervisor")
-        rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "f"}, timeout_s=5.0)
+        supervisor = SupervisorClient(s, procs)
+        supervisor.wait(lambda st: st["state"] == "idle", 30, "the supervisor")
+        rep = supervisor.request({"op": "start", "algo": "pd", "run_id": "f"})
         assert rep["ok"], rep
-        wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
+        supervisor.wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
         sched = Subscriber(s, "schedule", "sim")
         m = sched.wait_next(3.0)
         assert m is not None and m.learner, m  # the Schedule names the learner that fetched the config
         real = m.learner
         cmd = Publisher(s, "command", "sim")
         fake_sched = Publisher(s, "schedule", "sim")
-        t0, step0 = time.monotonic(), status()["step"]
+        t0, step0 = time.monotonic(), supervisor.status()["step"]
         for _ in range(1000):  # the default source, no run id: what `softstewart pub command` sends
             cmd.put(sc.Command(action=(1.0, 1.0)))
         for _ in range(200):  # the right run id from someone else
@@ -53,12 +47,12 @@ def test_forged_commands_schedules_and_liveliness_do_no_harm(router, procs, tmp_
             fake_sched.put(sc.Schedule(run_id="nobody", phase="train", step=5))
             time.sleep(0.01)
         time.sleep(1.0)
-        st = status()
+        st = supervisor.status()
         elapsed = time.monotonic() - t0
         assert st["step"] - step0 <= 10 * elapsed * 1.5 + 5, (st["step"] - step0, elapsed)  # the learner's 10 Hz
         assert sum(st["rejected"].values()) >= 1220 and st["rejected"].get("nan", 0) == 20, st["rejected"]
         # the learner kept its agent and keeps acting for run f
-        wait(lambda x: x["step"] > st["step"] + 5, 20, "steps after the forgery")
+        supervisor.wait(lambda x: x["step"] > st["step"] + 5, 20, "steps after the forgery")
         assert not list((tmp_path / "f" / "learner").glob("prev-*"))
         assert "run nobody" in learner.output()  # refused by the supervisor: ignored, agent kept
         rows = [json.loads(line) for line in (tmp_path / "f" / "transitions.jsonl").read_text().splitlines()]
@@ -70,7 +64,7 @@ def test_forged_commands_schedules_and_liveliness_do_no_harm(router, procs, tmp_
         learner.signal(9)
         learner.wait(10)
         t_kill = time.monotonic()
-        wait(lambda x: x["state"] == "paused" and "service:learner" in x["paused_reasons"], 6, "the pause")
+        supervisor.wait(lambda x: x["state"] == "paused" and "service:learner" in x["paused_reasons"], 6, "the pause")
         assert time.monotonic() - t_kill < 4.0
         token.undeclare()
         for x in (sched, cmd, fake_sched):

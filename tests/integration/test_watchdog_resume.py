@@ -8,44 +8,38 @@ import time
 import pytest
 
 from shared.rundir import find_checkpoint, open_checkpoint
-from tests.fake_rig import FakeRigProc, start_supervised_pd_stack, wait_status
+from tests.fake_rig import FakeRigProc, SupervisorClient, start_supervised_pd_stack
 
 pytestmark = [pytest.mark.timeout(120)]
 
 
 def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, procs, tmp_path):
-    from shared.bus import Subscriber, open_session, request
-    from shared.topics import query_key
+    from shared.bus import Subscriber, open_session
 
     learner, rig = start_supervised_pd_stack(procs, router, tmp_path)
     with open_session(connect=[router]) as s:
-        def status():
-            return request(s, query_key("sim"), {"op": "status"}, timeout_s=3.0)
-
-        def wait(pred, timeout_s, what):
-            return wait_status(s, procs, pred, timeout_s, what)
-
-        wait(lambda st: st["state"] == "idle", 30, "the supervisor")
-        rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "w", "eval_steps": 3}, timeout_s=5.0)
+        supervisor = SupervisorClient(s, procs)
+        supervisor.wait(lambda st: st["state"] == "idle", 30, "the supervisor")
+        rep = supervisor.request({"op": "start", "algo": "pd", "run_id": "w", "eval_steps": 3})
         assert rep["ok"], rep
-        wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
+        supervisor.wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
         rig.signal(9)
         rig.wait(10)
-        st = wait(lambda st: st["state"] == "paused", 5, "the pause")
+        st = supervisor.wait(lambda st: st["state"] == "paused", 5, "the pause")
         assert {"service:sim", "service:perception", "service:actuation"} <= set(st["paused_reasons"])
         step = st["step"]
         time.sleep(1.0)
-        assert status()["step"] == step
+        assert supervisor.status()["step"] == step
         rig2 = FakeRigProc("--connect", router, name="fake_rig2")
         procs.items.append(rig2)
-        wait(lambda st: st["state"] == "train" and st["step"] > step + 5, 30, "the resumed run")
+        supervisor.wait(lambda st: st["state"] == "train" and st["step"] > step + 5, 30, "the resumed run")
 
         # an evaluation on request: the learner acts without exploring, then training goes on
         stats = Subscriber(s, "learner_stats", "sim")
-        rep = request(s, query_key("sim"), {"op": "eval"}, timeout_s=5.0)
+        rep = supervisor.request({"op": "eval"})
         assert rep["ok"] and rep["state"] == "eval", rep
         t_eval = time.monotonic()
-        st = wait(lambda st: st["state"] == "train" and st["evals_done"] == 1, 60, "the evaluation to end")
+        st = supervisor.wait(lambda st: st["state"] == "train" and st["evals_done"] == 1, 60, "the evaluation to end")
         assert st["train_step"] < st["step"]  # evaluation steps are steps, not training steps
         modes = set()
         deadline = time.monotonic() + 5
@@ -60,7 +54,7 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
         assert time.monotonic() - t_eval < 60
 
         # SIGTERM: the learner writes its checkpoint and exits cleanly
-        before = status()["step"]
+        before = supervisor.status()["step"]
         learner.signal(15)
         assert learner.wait(30) == 0, learner.output()
         ck = open_checkpoint(find_checkpoint(tmp_path / "w"))

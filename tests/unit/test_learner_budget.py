@@ -2,20 +2,13 @@
 
 import numpy as np
 import pytest
-import torch
 
 from services.learner.budget import DeadlineGuard, size_samples
 from services.learner.factory import make_agent
 from services.learner.mbrl import BUDGET_START_SAMPLES
 from shared.config import load_config, replace
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def small(**over):

@@ -23,8 +23,9 @@ def double_integrator(x, u, dt=0.1):
     return torch.stack([p + dt * v2, v2], -1)
 
 
-def make(seed=0, **kw):
-    args = dict(
+def planner_args(seed=0, **kw):
+    """A small planner on the integrator, driven to x = 1 (``kw`` overrides)."""
+    return dict(
         nx=1,
         nu=1,
         horizon=10,
@@ -35,9 +36,11 @@ def make(seed=0, **kw):
         dynamics=integrator,
         reward=quad_reward(torch.tensor([1.0])),
         seed=seed,
-    )
-    args.update(kw)
-    return MPPI(**args)
+    ) | kw
+
+
+def make(seed=0, **kw):
+    return MPPI(**planner_args(seed, **kw))
 
 
 def test_weights_sum_to_one_and_actions_stay_in_bounds():
@@ -68,9 +71,9 @@ def test_drives_integrator_to_target():
 
 
 def test_stabilises_double_integrator():
-    p = MPPI(
+    p = make(
+        seed=1,
         nx=2,
-        nu=1,
         horizon=20,
         samples=512,
         temperature=0.05,
@@ -78,7 +81,6 @@ def test_stabilises_double_integrator():
         noise_beta=0.3,
         dynamics=double_integrator,
         reward=lambda x, u: -(x[:, 0] ** 2) - 0.1 * x[:, 1] ** 2,
-        seed=1,
     )
     x = torch.tensor([1.0, 0.0])
     for _ in range(80):
@@ -114,18 +116,7 @@ def test_entropy_larger_for_more_spread_trajectory():
 
 
 def test_maxdiff_alpha_rewards_spread_and_zero_alpha_is_mppi():
-    kw = dict(
-        nx=1,
-        nu=1,
-        horizon=10,
-        samples=256,
-        temperature=0.1,
-        noise_std=0.5,
-        dynamics=integrator,
-        reward=lambda x, u: torch.zeros(x.shape[0]),
-        explore_dims=(0,),
-        seed=5,
-    )
+    kw = planner_args(seed=5, reward=lambda x, u: torch.zeros(x.shape[0]), explore_dims=(0,))
     md = MaxDiff(**kw)
     mp = MPPI(**{k: v for k, v in kw.items() if k != "explore_dims"})
     assert torch.equal(md.command(torch.zeros(1), alpha=0.0), mp.command(torch.zeros(1)))
@@ -148,7 +139,7 @@ def test_reset_after_a_plan_zeroes_the_nominal():
 
 
 def test_maxdiff_alpha_in_std_units_keeps_its_weight_whatever_the_reward_scale():
-    kw = dict(nx=1, nu=1, horizon=10, samples=256, temperature=0.1, noise_std=0.5, dynamics=integrator, explore_dims=(0,), seed=5)
+    kw = {k: v for k, v in planner_args(seed=5, explore_dims=(0,)).items() if k != "reward"}
 
     def planner(scale, units):
         return MaxDiff(reward=lambda x, u: scale * quad_reward(torch.tensor([1.0]))(x, u), alpha_units=units, **kw)

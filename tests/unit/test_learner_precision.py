@@ -8,13 +8,7 @@ from services.learner.model import PlanNet, RolloutEngine, bf16_available
 
 needs_bf16 = pytest.mark.skipif(not bf16_available(), reason="this torch has no oneDNN kernels")
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
