@@ -46,6 +46,7 @@ sys.path.insert(0, str(REPO))
 import msgspec  # noqa: E402
 
 from shared import schemas as s  # noqa: E402
+from shared.clock import wait_until as wait  # noqa: E402
 from shared.topics import topic  # noqa: E402
 
 # topics each service subscribes to (what the fuzz aims at)
@@ -200,16 +201,6 @@ def rpc(session, op: dict, timeout_s: float = 3.0) -> dict:
     from shared.topics import query_key
 
     return request(session, query_key("sim"), op, timeout_s=timeout_s)
-
-
-def wait(pred, timeout_s: float, poll_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(poll_s)
-    return None
 
 
 def status(session) -> dict:

@@ -123,9 +123,13 @@ def mode(cfg, seed, fault, tilt=0.03):
     return freq, d / math.sqrt(4 * math.pi**2 + d * d)
 
 
-def hysteresis(cfg, seed, fault, amp=0.06, period=20.0):
-    rig, chain = _fresh(cfg, seed, fault)
-    dt = 0.02
+def hysteresis(cfg, seed, fault):
+    return loop_width(*_fresh(cfg, seed, fault))
+
+
+def loop_width(rig, chain, amp=0.06, period=20.0, dt=0.02):
+    """Achieved pitch at zero command, descending minus ascending branch, of a triangle pitch command's
+    second cycle (``tests/unit/test_sim_hsa.py`` measures its loops with this too)."""
     n = int(period / dt)
     cmds, got = [], []
     for cycle in range(2):

@@ -10,6 +10,17 @@ def wall_ns() -> int:
     return time.time_ns()
 
 
+def wait_until(pred, timeout_s: float, poll_s: float = 0.01):
+    """The first truthy value of ``pred()``, asked every ``poll_s`` for up to ``timeout_s`` (wall time); else None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(poll_s)
+    return None
+
+
 class SimClock:
     """Follows the simulator's clock topic; falls back to wall time until the first tick.
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from shared.clock import wait_until
 from shared.rundir import find_checkpoint
 from tests.procs import REPO
 
@@ -67,13 +68,10 @@ def rpc(session, payload, timeout_s=5.0):
 
 
 def wait_for(pred, timeout_s, what, procs, poll_s=0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{procs.dump()}")
+    v = wait_until(pred, timeout_s, poll_s)
+    if not v:
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{procs.dump()}")
+    return v
 
 
 def tilt_rad(truth) -> float:

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from bench.bench_plant import loop_width
 from services.actuation.chain import CommandChain
 from services.sim import hsa
 from services.sim.physics import Rig
@@ -54,21 +55,8 @@ def _asymmetry(g):
     return max(abs(g[0] - g[1]) / (0.5 * (g[0] + g[1])), abs(g[2] - g[3]) / (0.5 * (g[2] + g[3])))
 
 
-def _loop_width(rig, chain, amp=0.06, period=8.0, dt=0.05):
-    """Achieved pitch on the way down minus on the way up, at zero command, of a slow triangle."""
-    n = int(period / dt)
-    down = up = None
-    for cycle in range(2):
-        for k in range(n):
-            ph = k / n
-            c = amp * (4 * ph if ph < 0.25 else 2 - 4 * ph if ph < 0.75 else 4 * ph - 4)
-            rig.set_goal_ticks(chain.tilt_to_ticks(0.0, c))
-            rig.step(dt)
-            if cycle == 1 and k == n // 2:
-                down = rig.truth().plate_rpy_rad[1]
-            if cycle == 1 and k == n - 1:
-                up = rig.truth().plate_rpy_rad[1]
-    return down - up
+def _loop_width(rig, chain, period=8.0):
+    return loop_width(rig, chain, period=period, dt=0.05)
 
 
 def test_extension_per_radian_falls_toward_the_ends_of_travel():
