@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import random
-import signal
 import socket
 import subprocess
 import sys
@@ -30,6 +29,7 @@ sys.path.insert(0, str(REPO))
 from services.sim import dynamixel_emu as dx  # noqa: E402
 from shared import schemas  # noqa: E402
 from shared.bus import Publisher, open_session  # noqa: E402
+from shared.process import stop_process  # noqa: E402
 
 
 def _free_port() -> int:
@@ -47,16 +47,6 @@ def _start(*args: str, log) -> subprocess.Popen:
         stdin=subprocess.DEVNULL,
         start_new_session=True,
     )
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -141,7 +131,7 @@ def main() -> int:
         )
     finally:
         for p in reversed(procs):
-            _stop(p)
+            stop_process(p, 5)
         link.close()
         log.close()
     print(json.dumps(result))

@@ -16,6 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from shared.process import stop_process
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -75,16 +77,18 @@ class Proc:
         except subprocess.TimeoutExpired:
             return None
 
+    def wait_for_path(self, path: Path, timeout_s: float, logs=None) -> None:
+        """Wait until this process has made ``path`` (``sim serve``'s servo link, say); fail with its output
+        (or ``logs()``) if it exits first or takes longer than ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while not path.exists() and time.monotonic() < deadline and self.alive():
+            time.sleep(0.05)
+        assert path.exists(), (logs or self.output)()
+
     def stop(self, timeout_s: float = 5.0) -> int | None:
         """SIGTERM, wait, then SIGKILL the whole process group. Returns the exit code."""
         if self.alive():
-            self.p.send_signal(signal.SIGTERM)
-            if self.wait(timeout_s) is None:
-                try:
-                    os.killpg(self.p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.wait(timeout_s)
+            stop_process(self.p, timeout_s, kill_wait_s=timeout_s)
         else:
             try:  # children left in the group
                 os.killpg(self.p.pid, signal.SIGKILL)

@@ -46,6 +46,7 @@ from pathlib import Path
 
 from shared import rundir
 from shared.config import DEFAULT_PRESET, preset_name
+from shared.process import stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -172,16 +173,7 @@ class Service:
         return False
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=5)
-        return self.proc.returncode
+        return None if self.proc is None else stop_process(self.proc, timeout_s)
 
 
 def plan_services(o: dict[str, str], link: Path) -> list[Service]:

@@ -33,6 +33,7 @@ from typing import TextIO
 
 from services.runs import reproduce as rp
 from shared import rundir
+from shared.process import stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 SWEEP_FILE = "sweep.json"
@@ -145,17 +146,9 @@ class _Child:
 
     def stop(self, timeout_s: float) -> int | None:
         """SIGTERM (the run checkpoints), wait, then SIGKILL its process group."""
-        self.terminate()
-        try:
-            self.p.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(self.p.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            self.p.wait(timeout=10)
+        rc = stop_process(self.p, timeout_s, kill_wait_s=10)
         self.close()
-        return self.p.returncode
+        return rc
 
     def close(self) -> None:
         if not self.log.closed:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from shared.process import stop_process
 from tests.procs import REPO
 
 pytestmark = [pytest.mark.timeout(180)]
@@ -75,13 +76,7 @@ class NsProcs:
 
     def stop_all(self):
         for _, p, _ in reversed(self.items):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait(5)
+            stop_process(p, 10)
 
 
 def _rpc(ns, ep, *args):
