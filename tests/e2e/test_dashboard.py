@@ -38,10 +38,7 @@ def start_stack(procs, router, tmp_path, dash_port):
     procs.start("supervisor", "--connect", router, "--set", sup_runs, name="supervisor")
     procs.start("learner", "--connect", router, "--set", sup_runs, name="learner")
     procs.start("dashboard", "--connect", router, "--port", str(dash_port), name="dashboard")
-    deadline = time.monotonic() + 60
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), procs.dump()
+    sim.wait_for_path(link, 60, logs=procs.dump)
     procs.start("actuation", "--port", str(link), "--connect", router, "--sim-clock", name="actuation")
 
 

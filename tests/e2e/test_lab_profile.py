@@ -68,10 +68,7 @@ def test_only_the_profiles_identities_may_command_and_the_authenticated_stack_ru
     assert wait_port(port, 15), router.output()
     sim = procs.start("sim", "serve", "--no-camera", "--servo-link", str(link), "--connect", ep,
                       "--set", 'sim.plant="nominal"', env=env, name="sim")  # a plate that rests level
-    deadline = time.monotonic() + 30
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), sim.output()
+    sim.wait_for_path(link, 30)
     act = procs.start("actuation", "--port", str(link), "--connect", ep, "-v", env=env, name="actuation")
     procs.start("supervisor", "--connect", ep, "--runs-dir", str(tmp_path / "runs"), env=env, name="supervisor")
 

@@ -90,10 +90,7 @@ def test_full_stack_run_with_fault_eval_and_learner_kill_resume(router, procs, t
     procs.start("perception", "--connect", router, name="perception")
     procs.start("supervisor", "--connect", router, "--set", sup_runs, name="supervisor")
     learner = procs.start("learner", "--connect", router, "--set", sup_runs, name="learner")
-    deadline = time.monotonic() + 60
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), procs.dump()
+    sim.wait_for_path(link, 60, logs=procs.dump)
     procs.start("actuation", "--port", str(link), "--connect", router, name="actuation")
 
     session = open_session(connect=[router])

@@ -74,10 +74,7 @@ def rig(router, procs, tmp_path):
         "sim", "serve", "--no-camera", "--servo-link", str(link), "--connect", router, "--set", 'sim.plant="nominal"',
         name="sim",
     )
-    deadline = time.monotonic() + 30
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), sim.output()
+    sim.wait_for_path(link, 30)
     act = procs.start("actuation", "--port", str(link), "--connect", router, "-v", name="actuation")
     session = open_session(connect=[router])
     try:
@@ -324,10 +321,7 @@ def test_with_sim_clock_the_command_watchdog_counts_sim_seconds(router, procs, t
         "--connect",
         router,
     )
-    deadline = time.monotonic() + 30
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), sim.output()
+    sim.wait_for_path(link, 30)
     act = procs.start("actuation", "--port", str(link), "--connect", router, "--sim-clock", name="actuation")
     with open_session(connect=[router]) as session:
         w = Watch(session, ["telemetry", "alert"])

@@ -49,10 +49,7 @@ def test_servos_at_another_baud_rate_are_found_and_the_fix_names_it(tmp_path):
 def test_the_simulated_rig_passes(router, procs, tmp_path):
     link = tmp_path / "ttyDXL"
     sim = procs.start("sim", "serve", "--servo-link", str(link), "--connect", router, name="sim")
-    deadline = time.monotonic() + 30
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), sim.output()
+    sim.wait_for_path(link, 30)
     p, c = _doctor("--port", str(link), "--connect", router, "--camera", "zenoh", "--seconds", "2")
     assert p.returncode == 0, p.stdout + p.stderr + sim.output()
     for name in ("serial port", "latency", "servos", "router", "torch"):

@@ -42,10 +42,7 @@ def test_record_reads_back_with_schemas_and_counts_and_replay_gives_the_same_sta
     sim = procs.start("sim", "serve", "--servo-link", str(link), "--connect", router, "--start", "0.05", "0.03",
                       name="sim")
     procs.start("perception", "--connect", router, "--config", str(conf), name="perception")
-    deadline = time.monotonic() + 60
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), procs.dump()
+    sim.wait_for_path(link, 60, logs=procs.dump)
     procs.start("actuation", "--port", str(link), "--connect", router, "--sim-clock", name="actuation")
     out = tmp_path / "rec.mcap"
     with open_session(connect=[router]) as session:

@@ -17,10 +17,7 @@ CFG = load_config("center")
 
 def _start_sim(procs, router, link, *extra):
     sim = procs.start("sim", "serve", "--servo-link", str(link), "--connect", router, *extra, name="sim")
-    deadline = time.monotonic() + 30
-    while not link.exists() and time.monotonic() < deadline and sim.alive():
-        time.sleep(0.05)
-    assert link.exists(), sim.output()
+    sim.wait_for_path(link, 30)
     return sim
 
 
