@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from services.perception.estimator import Estimator
     from services.sim.render import Renderer, camera_matrix
+    from services.sim.scenes import wander
     from shared.config import load_config, replace
 
     cv2.setNumThreads(1)
@@ -61,20 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(a.seed)
     fps = cfg.camera.fps
 
-    rpy = np.zeros(3)
-    xy, v = np.array([0.0, 0.0]), np.array([0.3, -0.2])
     render_ms, proc_ms, full_ms, tags_ms, puck_ms = [], [], [], [], []
     tilt_err, yaw_err, puck_err, vel_err = [], [], [], []
     n_plate = n_puck = n_visible = 0
     frames_for_bus: list = []
-    for i in range(a.frames):
-        rpy = rpy + rng.normal(0, 0.3 * DEG, 3)
-        rpy[:2] = np.clip(rpy[:2], -8 * DEG, 8 * DEG)
-        rpy[2] = np.clip(rpy[2], -1 * DEG, 1 * DEG)
-        xy = xy + v / fps
-        for k in range(2):
-            if abs(xy[k]) > 0.16:
-                v[k] = -v[k]
+    for i, (rpy, xy, v) in enumerate(wander(a.frames, rng, fps, v_mps=(0.3, -0.2), tilt_step_rad=0.3 * DEG,
+                                            wall_m=0.16)):
         hidden = i % 200 in range(100, 104)  # a hand over the puck now and then
         if i < 120:
             frames_for_bus.append((rpy.copy(), xy.copy()))

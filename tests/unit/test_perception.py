@@ -12,6 +12,7 @@ from services.perception.estimator import Estimator, VelocityFilter
 from services.perception.puck import ray_cast
 from services.perception.tags import PlatePose
 from services.sim.render import Renderer, camera_matrix
+from services.sim.scenes import wander
 from shared.config import load_config
 from shared.kinematics import rotation
 
@@ -31,21 +32,8 @@ def renderer(cfg):
 
 
 def trajectory(n: int, seed: int = 0):
-    """A plausible run: tilts wandering within ±8°, the puck rolling and bouncing between walls."""
-    rng = np.random.default_rng(seed)
-    rpy = np.zeros(3)
-    xy, v = np.array([0.02, -0.03]), np.array([0.25, -0.18])
-    out = []
-    for _ in range(n):
-        rpy = rpy + rng.normal(0, 0.4 * DEG, 3)
-        rpy[:2] = np.clip(rpy[:2], -8 * DEG, 8 * DEG)
-        rpy[2] = np.clip(rpy[2], -1 * DEG, 1 * DEG)
-        xy = xy + v / FPS
-        for k in range(2):
-            if abs(xy[k]) > 0.15:
-                v[k] = -v[k]
-        out.append((rpy.copy(), xy.copy(), v.copy()))
-    return out
+    return list(wander(n, np.random.default_rng(seed), FPS, xy_m=(0.02, -0.03), v_mps=(0.25, -0.18),
+                       tilt_step_rad=0.4 * DEG, wall_m=0.15))
 
 
 def run(est, renderer, traj, t0_ns=1_000_000_000):
