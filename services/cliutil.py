@@ -1,7 +1,7 @@
 """Helpers shared by the service commands: the common options, config from them, a bus session, clear failures.
 
-Every command declares its common options with the types below, so each one
-has the same name, help, default and environment variable everywhere:
+Every command takes its common options from here, so each one has the same
+name, help, default and environment variable everywhere:
 
     --preset NAME        the config preset (default: shared.config's)
     --config FILE        TOML merged over the preset
@@ -12,13 +12,12 @@ has the same name, help, default and environment variable everywhere:
 
 Precedence, lowest first: preset < --config < --set < --connect/--rig/--zenoh-config
 (each given as an option or, when it is not, by its environment variable).
-
-A command takes them all as one parameter: ``opts: Options = BUS_OPTIONS`` (the six) or
-``= CONFIG_OPTIONS`` (the first three), under ``@common_options``, which puts the options in
-that parameter's place (so in its place in ``--help``) and hands the command an ``Options``;
-``opts.load()`` is then its Config.
 Every failure a user can cause (no router, bad config key, unknown preset)
 ends the command with one ``error: ...`` line and exit status 2.
+
+A command takes them as one parameter, ``opts: Options = BUS_OPTIONS`` (all six) or
+``= CONFIG_OPTIONS`` (the first three), under ``@common_options``: the options stand in that
+parameter's place (and so in its place in ``--help``), and ``opts.load()`` is the Config.
 """
 
 from __future__ import annotations

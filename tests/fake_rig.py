@@ -101,11 +101,19 @@ class SupervisorClient:
     def __init__(self, session, procs):
         self.session, self.procs = session, procs
 
-    def request(self, payload: dict, timeout_s: float = 5.0) -> dict:
-        from shared.bus import request
+    def request(self, payload: dict, timeout_s: float = 5.0, retry_s: float = 0.0) -> dict:
+        """The supervisor's reply; with ``retry_s``, asked again while no supervisor answers (one starting)."""
+        from shared.bus import BusError, request
         from shared.topics import query_key
 
-        return request(self.session, query_key("sim"), payload, timeout_s=timeout_s)
+        deadline = time.monotonic() + retry_s
+        while True:
+            try:
+                return request(self.session, query_key("sim"), payload, timeout_s=timeout_s)
+            except BusError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
 
     def status(self) -> dict:
         return self.request({"op": "status"}, timeout_s=3.0)

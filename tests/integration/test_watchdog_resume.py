@@ -65,22 +65,16 @@ def test_lost_rig_services_pause_the_run_and_their_return_resumes_it(router, pro
 
 
 def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_run(router, procs, tmp_path):
-    from shared.bus import BusError, Subscriber, open_session, request
-    from shared.topics import query_key
+    from shared.bus import Subscriber, open_session
 
-    sup = procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
+    sup_proc = procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
     procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
     procs.items.append(FakeRigProc("--connect", router, name="fake_rig"))
     with open_session(connect=[router]) as s:
-        def ask(payload, timeout_s=30.0):
-            deadline = time.monotonic() + timeout_s
-            while True:
-                try:
-                    return request(s, query_key("sim"), payload, timeout_s=2.0)
-                except BusError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.2)
+        supervisor = SupervisorClient(s, procs)
+
+        def ask(payload):
+            return supervisor.request(payload, timeout_s=2.0, retry_s=30.0)
 
         assert ask({"op": "start", "algo": "pd", "run_id": "k"})["ok"]
         deadline = time.monotonic() + 60
@@ -90,8 +84,8 @@ def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_ru
             time.sleep(0.2)
         cmds = []
         sub = Subscriber(s, "command", "sim", on_msg=lambda m: cmds.append(time.monotonic()))
-        sup.signal(9)
-        sup.wait(10)
+        sup_proc.signal(9)
+        sup_proc.wait(10)
         t_kill = time.monotonic()
         time.sleep(3.0)
         # without a fresh schedule the learner holds (learner_service.schedule_max_age_s = 1 s); the margin
@@ -116,34 +110,22 @@ def test_a_supervisor_that_dies_stops_the_learner_and_a_new_one_continues_the_ru
 
 
 def test_on_the_lab_rig_evaluation_releases_are_asked_of_the_operator(router, procs, tmp_path):
-    from shared.bus import BusError, Subscriber, open_session, request
-    from shared.topics import query_key
+    from shared.bus import Subscriber, open_session
 
     procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), "--lab", name="supervisor")
     procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
     procs.items.append(FakeRigProc("--connect", router, name="fake_rig"))
     with open_session(connect=[router]) as s:
+        supervisor = SupervisorClient(s, procs)
         alerts, releases = [], []
         subs = [Subscriber(s, "alert", "sim", on_msg=alerts.append),
                 Subscriber(s, "release", "sim", on_msg=releases.append)]
-        rep = None
-        deadline = time.monotonic() + 30
-        while rep is None and time.monotonic() < deadline:
-            try:
-                rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "lab", "eval_steps": 2,
-                                                    "overrides": {"task.train_steps": 10}}, timeout_s=2.0)
-            except BusError:
-                time.sleep(0.3)
-        assert rep and rep["ok"], rep
-        deadline = time.monotonic() + 60
-        st = {}
-        while time.monotonic() < deadline:
-            st = request(s, query_key("sim"), {"op": "status"}, timeout_s=3.0)
-            if st["state"] == "stopped":
-                break
-            time.sleep(0.2)
+        rep = supervisor.request({"op": "start", "algo": "pd", "run_id": "lab", "eval_steps": 2,
+                                  "overrides": {"task.train_steps": 10}}, timeout_s=2.0, retry_s=30.0)
+        assert rep["ok"], rep
+        st = supervisor.wait(lambda st: st["state"] == "stopped", 60, "the run's end")
         for sub in subs:
             sub.close()
-    assert st["state"] == "stopped" and st["evals_done"] == 1, procs.dump()
+    assert st["evals_done"] == 1, procs.dump()
     asks = [a.message for a in alerts if a.source == "supervisor" and "put the puck" in a.message]
     assert len(asks) == 6 and not releases  # six corners, nothing a sim would honour
