@@ -247,6 +247,14 @@ def run(
     finally:
         engine.close()
     out["precision"] = chosen.as_dict()
+    # the training updates' arithmetic, chosen the same way ("auto": bf16 only where it pays)
+    from services.learner.mbrl import VALUE_GAMMA
+    from services.learner.precision import choose_updates
+
+    out["updates"] = choose_updates(
+        "auto", tuple(lcfg.model_hidden), torch.device("cpu"), batch_size=lcfg.batch_size, gamma=VALUE_GAMMA,
+        seed=lcfg.seed,
+    ).as_dict()
     precisions = ["fp32"] + (["bf16"] if bf16_available() else [])
     out["plans"] = {}
     for prec in precisions:

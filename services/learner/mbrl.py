@@ -40,7 +40,7 @@ from services.learner.model import (
     bf16_available,
 )
 from services.learner.mppi import MPPI
-from services.learner.precision import PrecisionChoice, choose
+from services.learner.precision import PrecisionChoice, UpdateChoice, choose, choose_updates
 from services.learner.replay import ReplayBuffer, check_finite
 from shared.agent import ACT_DIM, OBS_DIM, Agent
 from shared.config import MAXDIFF_EXPLORE_DIMS, MODEL_BASED_ALGOS, ComputeConfig, LearnerConfig
@@ -130,6 +130,15 @@ class ModelBasedAgent(Agent):
             seed=cfg.seed,
         )
         self.precision = self.precision_choice.precision
+        self.update_choice: UpdateChoice = choose_updates(
+            compute.precision,
+            tuple(cfg.model_hidden),
+            self.device,
+            batch_size=cfg.batch_size,
+            gamma=VALUE_GAMMA,
+            seed=cfg.seed,
+        )
+        self._update_bf16 = self.update_choice.precision == "bf16"
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.model = DynamicsModel(cfg.model_hidden).to(self.device)
@@ -247,7 +256,8 @@ class ModelBasedAgent(Agent):
             self.model.set_normaliser(**norm)
         for _ in range(self.cfg.updates_per_step):
             batch = self.buffer.sample(self.cfg.batch_size, self.device)
-            loss, parts = self.model.loss(batch, VALUE_GAMMA)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._update_bf16):
+                loss, parts = self.model.loss(batch, VALUE_GAMMA)
             if not torch.isfinite(loss):
                 # a diverging step would poison every weight and, through them, every plan
                 skipped += 1

@@ -15,6 +15,12 @@ as fp32 does on probe states of a model fitted to synthetic puck transitions:
 
 It keeps bf16 when it agrees and is at least ``MIN_SPEEDUP`` times faster. Pure logic apart from the timing:
 ``agreement`` compares score vectors and is what the unit tests drive.
+
+Training updates are chosen the same way (``choose_updates``): the same fitted model
+takes ``UPDATE_STEPS`` Adam steps on the same batches in fp32 and under bf16 autocast;
+bf16 is kept only when its losses stay within ``LOSS_TOL`` of fp32's and it is at least
+``MIN_SPEEDUP`` times faster (a batch of 128 through 200-wide nets is mostly per-op
+overhead on a CPU, which autocast's casts only add to).
 """
 
 from __future__ import annotations
@@ -36,6 +42,8 @@ PROBES = 8
 # bf16 must beat fp32 by this much: near a tie the pick would flip from run to run with the
 # machine's load, and a run's plans with it
 MIN_SPEEDUP = 1.25
+UPDATE_STEPS = 30  # Adam steps per precision in the training check
+LOSS_TOL = 0.05  # |Δ mean loss| / fp32's mean loss over the check's last third
 
 
 @dataclass(frozen=True)
@@ -258,3 +266,97 @@ def choose(
     else:
         pick, why = "fp32", f"bf16 not {MIN_SPEEDUP}x faster here ({t32 / t16:.2f}x)"
     return PrecisionChoice(pick, requested, round(t32, 3), round(t16, 3), agr, why)
+
+
+@dataclass(frozen=True)
+class UpdateChoice:
+    """The arithmetic of the model's training updates, chosen like the planner's (``choose_updates``)."""
+
+    precision: str  # fp32 or bf16 (autocast)
+    requested: str
+    fp32_ms: float | None = None  # one update (batch, loss, backward, Adam), fastest of the check
+    bf16_ms: float | None = None
+    loss_rel_err: float | None = None  # |Δ mean loss| / fp32's over the check's last third
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def loss_agreement(ref: list[float], low: list[float], tol: float = LOSS_TOL) -> tuple[bool, float]:
+    """Whether a low-precision training path keeps fp32's losses: finite, and its mean over the
+    last third within ``tol`` (relative) of fp32's. Returns (ok, relative error)."""
+    if not ref or len(ref) != len(low):
+        raise ValueError("loss_agreement needs two loss curves of the same, non-zero length")
+    if not all(np.isfinite(low)):
+        return False, float("inf")
+    tail = max(1, len(ref) // 3)
+    r, lo = float(np.mean(ref[-tail:])), float(np.mean(low[-tail:]))
+    err = abs(lo - r) / max(abs(r), 1e-12)
+    return err <= tol, round(err, 6)
+
+
+def update_losses(
+    model: DynamicsModel, batches: list, gamma: float, bf16: bool, device: torch.device
+) -> tuple[list[float], float]:
+    """(losses, fastest update in ms) of a copy of ``model`` trained on ``batches`` by Adam."""
+    import copy
+
+    m = copy.deepcopy(model).to(device)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    losses, best = [], float("inf")
+    for b in batches:
+        t0 = time.perf_counter()
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            loss, _ = m.loss(b, gamma)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+        best = min(best, time.perf_counter() - t0)
+    return losses, best * 1e3
+
+
+def choose_updates(
+    requested: str,
+    hidden: tuple[int, ...],
+    device: torch.device,
+    *,
+    batch_size: int,
+    gamma: float,
+    seed: int = 0,
+) -> UpdateChoice:
+    """The precision of training updates: fp32 unless "auto" measures that bf16 pays and keeps the losses.
+
+    ``compute.precision = "bf16"`` asks for bf16 *planning*; training stays fp32 then, since
+    only the measurement can say that bf16 training pays here.
+    """
+    if requested != "auto":
+        return UpdateChoice("fp32", requested, reason="fp32 unless auto measures that bf16 pays")
+    if device.type == "cpu" and not torch.backends.mkldnn.is_available():
+        return UpdateChoice("fp32", requested, reason="no oneDNN kernels in this torch")
+    from services.learner.replay import ReplayBuffer
+    from shared.observation import ACT_DIM, OBS_DIM
+
+    model, _ = probe_model(hidden, seed)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            buf = ReplayBuffer(OBS_DIM, ACT_DIM, 512, PRED_DIMS, seed=seed)
+            for o, a, r, o2 in synthetic_transitions(512, seed + 2):
+                buf.add(o, a, r, o2)
+            batches = [buf.sample(batch_size, device) for _ in range(UPDATE_STEPS)]
+            ref, t32 = update_losses(model, batches, gamma, False, device)
+            low, t16 = update_losses(model, batches, gamma, True, device)
+    finally:
+        torch.set_num_threads(threads)
+    ok, err = loss_agreement(ref, low)
+    if not ok:
+        pick, why = "fp32", f"bf16 training losses drift {err:.1%} from fp32's"
+    elif t32 >= MIN_SPEEDUP * t16:
+        pick, why = "bf16", f"bf16 updates {t32 / t16:.2f}x faster, losses within {err:.1%}"
+    else:
+        pick, why = "fp32", f"bf16 updates not {MIN_SPEEDUP}x faster here ({t32 / t16:.2f}x)"
+    return UpdateChoice(pick, requested, round(t32, 3), round(t16, 3), err, why)

@@ -456,8 +456,8 @@ class LearnerService:
         self._train_stop.clear()
         self._train_thread = threading.Thread(target=self._train_loop, name="learner-train", daemon=True)
         self._train_thread.start()
-        log.info("run %s: agent %s on %s (%s)", run_id, agent.name, cfg.compute.device,
-                 getattr(agent, "precision_choice", "no planner"))
+        log.info("run %s: agent %s on %s (plans: %s; updates: %s)", run_id, agent.name, cfg.compute.device,
+                 getattr(agent, "precision_choice", "no planner"), getattr(agent, "update_choice", "-"))
 
     def _own_checkpoint(self, run_id: str) -> rundir.Checkpoint | None:
         """The newest readable checkpoint of run ``run_id`` in this learner's directory for it, if any."""

@@ -486,6 +486,7 @@ class Trainer:
             "horizon": self.cfg.learner.horizon,
             "device": self.cfg.compute.device,
             "precision": choice.as_dict() if (choice := getattr(self.agent, "precision_choice", None)) else None,
+            "update_precision": u.as_dict() if (u := getattr(self.agent, "update_choice", None)) else None,
             "eval": {
                 "protocol": ev["protocol"],
                 "mean_error_m": ev["mean_error_m"],

@@ -132,3 +132,25 @@ def test_a_bf16_agent_plans_learns_and_packs_its_weights_in_the_training_thread(
     again.load(tmp_path / "a.pt")
     assert again.precision == "bf16"  # a resumed auto run plans as it started
     np.testing.assert_allclose(again.act(obs), agent.act(obs), atol=1e-6)
+
+
+def test_training_losses_check_passes_the_same_curve_and_fails_a_drifting_one():
+    ref = [10.0 - 0.1 * i for i in range(30)]
+    ok, err = P.loss_agreement(ref, list(ref))
+    assert ok and err == 0
+    drifted = [v * 1.2 for v in ref]  # a low-precision path that trains to a 20 % higher loss
+    ok, err = P.loss_agreement(ref, drifted)
+    assert not ok and err == pytest.approx(0.2, rel=1e-3)
+    assert P.loss_agreement(ref, ref[:-1] + [float("nan")])[0] is False
+    with pytest.raises(ValueError, match="same, non-zero length"):
+        P.loss_agreement(ref, ref[:3])
+
+
+def test_update_precision_is_fp32_unless_auto_measures_bf16_paying():
+    fixed = P.choose_updates("bf16", (64, 64), torch.device("cpu"), batch_size=32, gamma=0.95)
+    assert fixed.precision == "fp32" and fixed.fp32_ms is None  # bf16 *planning* was asked for
+    auto = P.choose_updates("auto", (64, 64), torch.device("cpu"), batch_size=32, gamma=0.95)
+    assert auto.precision in ("fp32", "bf16") and auto.fp32_ms > 0 and auto.bf16_ms > 0
+    assert auto.loss_rel_err is not None and auto.reason
+    if auto.precision == "bf16":  # kept only when it pays and keeps fp32's losses
+        assert auto.fp32_ms >= P.MIN_SPEEDUP * auto.bf16_ms and auto.loss_rel_err <= P.LOSS_TOL
