@@ -43,8 +43,15 @@ def stroke(theta_rad: np.ndarray, rate_m_per_rad, end_ext_rad: float, end_con_ra
     """
     th = np.asarray(theta_rad)
     end = np.where(th >= 0.0, end_ext_rad, end_con_rad)
-    u = np.clip(th / end, -1.0, 1.0)
-    return (rate_m_per_rad * end) * (u * (1.0 - (1.0 / 3.0) * u * u))
+    u = th / end
+    np.minimum(u, 1.0, out=u)  # in place: the simulator calls this per chunk, and np.clip costs more
+    np.maximum(u, -1.0, out=u)
+    w = (1.0 / 3.0) * u
+    w *= u
+    np.subtract(1.0, w, out=w)
+    w *= u
+    w *= rate_m_per_rad * end
+    return w
 
 
 # Prandtl-Ishlinskii: play operators of radii R·(1/3, 2/3, 1), each weighted _PLAY_W; the rest of
@@ -64,6 +71,30 @@ def play(x: np.ndarray, x_prev: np.ndarray, y0: np.ndarray, radii: np.ndarray) -
     # with s = ±1 the direction of each column, both cases are s·max(s·y0, s·x − r)
     s = np.where(x[-1] >= x_prev, 1.0, -1.0)
     return s * np.maximum(s * y0, (s * x)[:, None, :] - radii)
+
+
+def play_mix(x: np.ndarray, x_prev: np.ndarray, y0: np.ndarray, radii: np.ndarray, w: float):
+    """The Prandtl-Ishlinskii output (1 − k·w)·x + w·Σ plays over a monotone stretch, and the plays' end
+    states: the same numbers as summing ``play``'s output, in fewer array passes (a sign flip is exact).
+    """
+    s = np.where(x[-1] >= x_prev, 1.0, -1.0)
+    sx = s * x
+    sy0 = s * y0
+    acc = None
+    for k in range(len(radii)):  # z_k = s·y_k = max(s·y0_k, s·x − r_k)
+        z = sx - radii[k]
+        np.maximum(z, sy0[k], out=z)
+        sy0[k] = z[-1]
+        if acc is None:
+            acc = z
+        else:
+            acc += z
+    acc *= w
+    sx *= 1.0 - len(radii) * w
+    sx += acc
+    sx *= s
+    sy0 *= s
+    return sx, sy0
 
 
 def wear_stiffness(cfg: StrutConfig, wear: float) -> float:

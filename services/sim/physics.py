@@ -74,6 +74,8 @@ from shared.config import Config
 from shared.kinematics import RAD_PER_TICK, StewartGeometry, hexagon_apothem
 
 TICKS_PER_RAD = 1.0 / RAD_PER_TICK
+_ALL_TRUE = np.ones(6, bool).tobytes()
+_NONE_TRUE = np.zeros(6, bool).tobytes()
 
 # XM430-W350-T: 4.1 N·m stall at 2.3 A; idle draw; thermal model of the motor housing
 _KT_NM_PER_A = 4.1 / 2.3
@@ -162,6 +164,9 @@ class _Modal(NamedTuple):
     pw_cache: dict
     omega2: np.ndarray  # (3,) ω²
     lam_sq: np.ndarray  # (3,) λ²
+    MT: np.ndarray  # (6, 3) M transposed, contiguous
+    len0: np.ndarray  # (6,) the lengths at which the static target is level: L0 + sag
+    dlam: complex | np.ndarray  # λ̄ − λ
 
 
 _JAC_CACHE: dict = {}
@@ -214,6 +219,7 @@ class Rig:
         self.geometry = StewartGeometry(cfg.geometry, sc.new_nominal_len_m)
         self.L0 = self.geometry.ik(0.0, 0.0)
         self.J, self._H = _jacobians(self.geometry)  # (6, 3) and the halved Hessians (9, 6)
+        self._neighbour = hsa.neighbour_extension(np.eye(6)).T  # (6, 6): lengths → neighbour_extension
         self.K0 = np.diag(self.J.T @ self.J).copy()
         c = p.roll_pitch_coupling
         self.C = np.array([[1.0, c, 0.0], [c, 1.0, 0.0], [0.0, 0.0, 1.0]])  # roll/pitch coupling
@@ -266,6 +272,7 @@ class Rig:
         self._weights = self._strut_weights()
         self._loads_fresh = True
         self.trace = RigTrace()
+        self._chunk_n = self._chunk_limit()
         # start at rest in the static equilibrium of the neutral servos (sag and wear included)
         self._buckled_any = False
         self.q = self._targets(self._rest0[None, :], self._modal(self._weights))[0]
@@ -444,8 +451,9 @@ class Rig:
         n = int(math.floor(self._debt_s / self.h + 1e-6))
         self._debt_s = max(0.0, self._debt_s - n * self.h)
         traces = []
+        limit = self._chunk_n
         while n > 0:
-            m = min(n, self._chunk_limit())
+            m = min(n, limit)
             traces.append(self._chunk(m))
             n -= m
         if len(traces) == 1:
@@ -481,33 +489,46 @@ class Rig:
     def _servo_trajectory(self, n: int) -> np.ndarray:
         """Servo positions (n, 6) in ticks at the end of each substep, goal held constant."""
         sc = self.cfg.sim.strut
-        t = self._times(n)[:, None]
         kp = sc.servo_kp_per_s
         rate = sc.servo_rate_rad_s * TICKS_PER_RAD
-        all_on = bool(self._torque.all())
+        all_on = self._torque.tobytes() == _ALL_TRUE
         target = self.goal_ticks if all_on else np.where(self._torque, self.goal_ticks, self.neutral)
         e0 = target - self.pos_ticks
         ae = np.abs(e0)
         elin = rate / kp
+        decay = self._decay(n)
         if all_on and ae.max() <= elin:  # the common case: every servo within its linear band
-            return target - e0 * self._decay(n)[:, None]
+            return target - e0 * decay
         # ramp at the rate limit until the error is within the linear band (at t1), then decay
         # exponentially: e = sgn·(max(ramp − elin, 0) + min(|e0|, elin)·min(1, exp(−kp·(t − t1))))
         t1 = np.maximum(0.0, (ae - elin) / rate)
-        ramp = np.maximum((ae - elin) - rate * t, 0.0)
-        tail = np.minimum(1.0, self._decay(n)[:, None] * np.exp(np.minimum(kp * t1, 600.0)))
-        driven = np.sign(e0) * (ramp + np.minimum(ae, elin) * tail)
+        ramp = (ae - elin) - self._ramp(n, rate)
+        np.maximum(ramp, 0.0, out=ramp)
+        tail = decay * np.exp(np.minimum(kp * t1, 600.0))
+        np.minimum(tail, 1.0, out=tail)
+        tail *= np.minimum(ae, elin)
+        ramp += tail
+        ramp *= np.sign(e0)  # driven
         if all_on:
-            return target - driven
-        limp = e0 * np.exp(-t / sc.limp_tau_s)
+            return target - ramp
+        driven = ramp
+        limp = e0 * np.exp(-self._times(n)[:, None] / sc.limp_tau_s)
         return target - np.where(self._torque, driven, limp)
 
     def _decay(self, n: int) -> np.ndarray:
-        """exp(-kp t) at the substep end times (n,)."""
+        """exp(-kp t) at the substep end times, as a column (n, 1)."""
         d = self._decay_cache.get(n)
         if d is None:
-            d = self._decay_cache[n] = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))
+            d = self._decay_cache[n] = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))[:, None]
         return d
+
+    def _ramp(self, n: int, rate: float) -> np.ndarray:
+        """rate · t at the substep end times, as a column (n, 1)."""
+        key = (n, rate)
+        r = self._decay_cache.get(key)
+        if r is None:
+            r = self._decay_cache[key] = rate * self._times(n)[:, None]
+        return r
 
     def _times(self, n: int) -> np.ndarray:
         """Substep end times (n,) relative to the chunk start."""
@@ -552,7 +573,8 @@ class Rig:
         beta = b1 * (a - 1.0) / lam
         self._modal_key = key
         self._modal_cache = _Modal(
-            M, Q.reshape(9, 3), sag, compliance, omega, lam, lam2, a, beta, {}, omega**2, lam * lam
+            M, Q.reshape(9, 3), sag, compliance, omega, lam, lam2, a, beta, {}, omega**2, lam * lam,
+            np.ascontiguousarray(M.T), self.L0 + sag, lam2 - lam,
         )
         return self._modal_cache
 
@@ -560,12 +582,11 @@ class Rig:
         """Rest lengths (n, 6) along a monotone servo path: stroke, hysteresis, creep, cut transmission."""
         sc = self.cfg.sim.strut
         p = self.params
-        theta = (pos - self.neutral) * self._dir_rad
+        theta = pos - self.neutral
+        theta *= self._dir_rad
         x = hsa.stroke(theta, self._rate, sc.stroke_end_ext_rad, sc.stroke_end_con_rad)
         if self._play_r is not None:
-            y = hsa.play(x, self._x_last, self._play_y, self._play_r)  # (n, 3, 6)
-            self._play_y = y[-1]
-            x_h = (1.0 - 3.0 * hsa.PLAY_W) * x + hsa.PLAY_W * (y[:, 0] + y[:, 1] + y[:, 2])
+            x_h, self._play_y = hsa.play_mix(x, self._x_last, self._play_y, self._play_r, hsa.PLAY_W)
         else:
             x_h = x
         self._x_last = x[-1]
@@ -578,15 +599,20 @@ class Rig:
                 pw = (self._creep_a ** np.arange(1, n + 1))[:, None]
                 c = self._creep_cache[n] = (pw, (1.0 - self._creep_a) / pw, beta * pw)
             pw, ipw, bpw = c
-            s = self._creep_z + np.cumsum(x_h * ipw, axis=0)
+            s = x_h * ipw
+            np.cumsum(s, axis=0, out=s)
+            s += self._creep_z
             self._creep_z = pw[-1] * s[-1]
-            ext = (1.0 - beta) * x_h + bpw * s
+            s *= bpw
+            ext = (1.0 - beta) * x_h
+            ext += s
         else:
             ext = x_h
         if self._cut_any:
             tx = np.where(ext > 0.0, sc.cut_extension_transmission, sc.cut_contraction_transmission)
             ext = np.where(self.cut_stiffness < 1.0, ext * tx, ext)
-        return self._rest0 + ext
+        ext += self._rest0
+        return ext
 
     def _targets(self, rest: np.ndarray, md: _Modal) -> np.ndarray:
         """The plate's static target (n, 3) for rest lengths (n, 6)."""
@@ -598,14 +624,21 @@ class Rig:
                 + self._buckle_noise_m
                 + self._buckle_bias_m
             )
-        q1 = (eff - (self.L0 + md.sag)) @ md.M.T
+        q1 = (eff - md.len0) @ md.M.T
         n = len(q1)
         qq = (q1[:, :, None] * q1[:, None, :]).reshape(n, 9)
-        t = q1 + qq @ md.Q
-        t[:, :2] *= (1.0 - sc.bend_stiffening_per_rad2 * (qq[:, 0] + qq[:, 4]))[:, None]  # roll² + pitch²
+        t = qq @ md.Q
+        t += q1
+        f = qq[:, 0] + qq[:, 4]  # roll² + pitch²
+        f *= sc.bend_stiffening_per_rad2
+        np.subtract(1.0, f, out=f)
+        t[:, :2] *= f[:, None]
         pk = self.puck
-        t[:, 0] += self.offset3[0] - self._puck_mg * pk.y * md.compliance[0]
-        t[:, 1] += self.offset3[1] + self._puck_mg * pk.x * md.compliance[1]
+        t += (
+            self.offset3[0] - self._puck_mg * pk.y * md.compliance[0],
+            self.offset3[1] + self._puck_mg * pk.x * md.compliance[1],
+            0.0,
+        )
         return t
 
     def _chunk(self, n: int) -> RigTrace:
@@ -624,7 +657,7 @@ class Rig:
             self._weights_key = key
         weights = self._weights
         md = self._modal(weights)
-        buckled_any = self._buckled_any = bool(self.buckled.any())
+        buckled_any = self._buckled_any = self.buckled.tobytes() != _NONE_TRUE
         if buckled_any:
             # a buckled HSA's shape depends on how it buckled (a bias drawn at the snap) and wanders
             # with the load (an AR(1) jitter with a 0.2 s correlation time, whatever the chunk length)
@@ -638,23 +671,34 @@ class Rig:
         pw = md.pw_cache.get(n)
         if pw is None:
             pw = md.pw_cache[n] = md.a[None, :] ** np.arange(1, n + 1)[:, None]
-        m0 = (md.lam2 * self.q - self.qd) / (md.lam2 - md.lam)
+        m0 = (md.lam2 * self.q - self.qd) / md.dlam
         m = pw * (m0 + md.beta * np.cumsum(target / pw, axis=0))
         q = 2.0 * m.real
         # q'' = ω²(u − q) − 2ζω q' = ω² u + 2 Re(λ² m), since λ² = −2ζωλ − ω²
-        qdd = md.omega2 * target + 2.0 * (md.lam_sq * m).real
+        qdd = 2.0 * (md.lam_sq * m).real
+        qdd += md.omega2 * target
         roll, pitch = q[:, 0], q[:, 1]
-        yaw = self.params.yaw_per_tilt * np.hypot(roll, pitch)
+        yaw = np.hypot(roll, pitch)
+        yaw *= self.params.yaw_per_tilt
 
         # puck: gravity in the plate frame, R^T [0, 0, -g] with R = Rz Ry Rx, plus the plate's own
         # accelerations: its angular acceleration pushes the puck's raised centre of mass sideways,
         # and the surface's vertical acceleration under the puck (heave and rotation) loads it
-        cp = np.cos(pitch)
+        sin = np.sin(q[:, :2])
+        cos = np.cos(q[:, :2])
+        gcp = G_MPS2 * cos[:, 1]
         puck = self.puck
         hc = self._com_h
-        gx = G_MPS2 * np.sin(pitch) - qdd[:, 1] * hc
-        gy = -G_MPS2 * cp * np.sin(roll) + qdd[:, 0] * hc
-        gn = np.maximum(G_MPS2 * cp * np.cos(roll) + qdd[:, 2] + qdd[:, 0] * puck.y - qdd[:, 1] * puck.x, 0.0)
+        a_roll, a_pitch = qdd[:, 0], qdd[:, 1]
+        gx = G_MPS2 * sin[:, 1]
+        gx -= a_pitch * hc
+        gy = a_roll * hc
+        gy -= gcp * sin[:, 0]
+        gn = gcp * cos[:, 0]
+        gn += qdd[:, 2]
+        gn += a_roll * puck.y
+        gn -= a_pitch * puck.x
+        np.maximum(gn, 0.0, out=gn)
         if puck.at_rest and float(np.max(gx * gx + gy * gy - (puck.p.mu_static * gn) ** 2)) <= 0.0:
             # static friction holds all chunk long: nothing moves
             xy = np.broadcast_to(np.array([puck.x, puck.y]), (n, 2))
@@ -677,7 +721,8 @@ class Rig:
             if abs(self.wear - self._wear_coef) > 1e-4:  # ~1 µm of nominal length: not every chunk
                 self._update_rest_coef()
         was = self.buckled
-        if buckled_any or hsa.neighbour_extension(rest_end).max() > sc.buckle_extension_m:
+        # neighbour_extension(rest_end).max() > buckle_extension_m, by a cheaper, conservative product
+        if buckled_any or float((self._neighbour @ rest_end).max()) > sc.buckle_extension_m - 1e-9:
             self.buckled = hsa.update_buckled(rest_end, was, sc)
         if self.buckled is not was and (self.buckled != was).any():
             snapped = self.buckled & ~was
@@ -696,12 +741,10 @@ class Rig:
         self._load_args = (rest_end, weights)
         self._loads_fresh = False
         self._thermal_dt_s += n * self.h
-        if self._thermal_dt_s >= 1.0 or cut.any():
+        if self._thermal_dt_s >= 1.0 or self._cut_any:
             self._update_loads()
-        rpy = np.empty((n, 3))
-        rpy[:, :2] = q[:, :2]
-        rpy[:, 2] = yaw
-        return RigTrace(t0 + self._times(n), xy, rpy)
+        q[:, 2] = yaw  # the trace's roll, pitch, yaw (the heave is in self.q)
+        return RigTrace(t0 + self._times(n), xy, q)
 
     def _buckle_step(self, dt_s: float, rest_end: np.ndarray, weights: np.ndarray) -> None:
         """Buckled struts snap between their two bowed shapes: with the way the plate moves them (pressed

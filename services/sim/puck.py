@@ -112,13 +112,13 @@ class PuckModel:
         rec = xs is not None
         if rec:
             xa, ya = xs.append, ys.append
-        for dvx, dvy, lims, limk in zip(ax, ay, ls, lk, strict=True):
-            if vx == 0.0 and vy == 0.0:
-                vx, vy, lim = dvx, dvy, lims
-            else:
+        for dvx, dvy, lims, limk in zip(ax, ay, ls, lk, strict=False):  # rows of one array
+            if vx or vy:  # moving (a puck at rest starts from the static limit)
                 vx += dvx
                 vy += dvy
                 lim = limk
+            else:
+                vx, vy, lim = dvx, dvy, lims
             sp = sqrt(vx * vx + vy * vy)
             if sp <= lim:
                 vx = vy = 0.0
