@@ -37,7 +37,7 @@ import numpy as np
 
 from services.actuation.chain import CommandChain
 from services.sim.measurement import Measurement
-from services.sim.physics import Rig
+from services.sim.physics import Rig, rig_rng
 from services.sim.puck import corner_xy, inside
 from shared.config import Config
 from shared.kinematics import hexagon_apothem
@@ -79,14 +79,10 @@ class SoftStewartEnv(gym.Env):
     # ----- construction -----------------------------------------------------------------------
 
     def _build(self, seed: int, start_xy) -> None:
-        ss = np.random.SeedSequence(seed)
-        rig_ss, meas_ss = ss.spawn(2)
+        meas_ss = np.random.SeedSequence(seed).spawn(2)[1]
         self.chain = CommandChain(self.cfg.actuation, self.cfg.geometry)
-        rig_rng = np.random.default_rng(rig_ss)
-        plant_rng = None
-        if seed != self._plant_seed:
-            plant_rng = np.random.default_rng(np.random.SeedSequence(self._plant_seed).spawn(2)[0])
-        self.rig = Rig(self.cfg, rig_rng, plant_rng)
+        plant_rng = rig_rng(self._plant_seed) if seed != self._plant_seed else None
+        self.rig = Rig(self.cfg, rig_rng(seed), plant_rng)
         self.measurement = Measurement(
             self.cfg.sim.measurement, np.random.default_rng(meas_ss), camera=self.rig.params.camera
         )

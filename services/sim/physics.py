@@ -199,6 +199,12 @@ def _jacobians(geo: StewartGeometry) -> tuple[np.ndarray, np.ndarray]:
     return J, H
 
 
+def rig_rng(seed: int) -> np.random.Generator:
+    """The Rig's generator for a run's seed: the in-process env and ``sim serve`` both draw their plant
+    (and the physics' noise) from it, so one seed is one rig on either path."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(2)[0])
+
+
 class Rig:
     """Six servos + HSAs, the plate and the puck; see the module docstring for the API and model."""
 

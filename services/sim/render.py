@@ -24,9 +24,18 @@ pupil-apriltags decodes), padded with the one-cell white quiet zone and turned
 plane with tag x = plane x, tag y = −plane y, tag z = −plane z (into the
 plane), i.e. ``R_plane_tag = TAG_IN_PLANE``; perception uses the same constant.
 
+A randomised plant's camera error (``services.sim.physics.CameraError``, the one the
+in-process env's measurement applies) is rendered as the calibration mistakes that cause
+it, so perception, which assumes the configured geometry, makes the same mistakes: the top
+tag glued slightly tilted (roll/pitch bias), turned (the plate frame's rotation) and shifted
+(the puck position offset) on the plate, and the puck's rim circle higher or lower than
+``camera.puck_above_plate_m`` (ray-cast onto the assumed height, positions scale about the
+camera's axis). ``tag_pose_in_plate`` and ``rim_height_m`` are those mappings.
+
 Use::
 
     r = Renderer(cfg)                       # once (builds textures, ~0.1 s)
+    r = Renderer(cfg, camera_error=rig.params.camera)   # a randomised plant's calibration error
     img = r.render(plate_rpy_rad, puck_xy_m, plate_xyz_m=None)   # (H, W) uint8
 
 or ``render(truth_like, cfg)`` with any object carrying ``plate_rpy_rad`` and
@@ -40,7 +49,7 @@ import math
 import cv2
 import numpy as np
 
-from shared.config import Config
+from shared.config import CameraConfig, Config
 from shared.kinematics import hexagon_vertices, neutral_plate_height_m, rotation
 
 # Pose of a tag in the plane it is glued to (see the module docstring).
@@ -67,6 +76,32 @@ def tag_image(tag_id: int, cells_px: int) -> np.ndarray:
     return cv2.copyMakeBorder(marker, cells_px, cells_px, cells_px, cells_px, cv2.BORDER_CONSTANT, value=255)
 
 
+def tag_pose_in_plate(cam: CameraConfig, error=None) -> tuple[np.ndarray, np.ndarray]:
+    """Where the top tag really is on the plate: (R_plate_tagplane (3, 3), its centre (3,)).
+
+    Perception takes the tag to sit square at ``top_tag_xy_m``, ``top_tag_above_plate_m``; a tag
+    really at R_X, x_X gives it the plate frame R_X·(that), so a point p of the plate reads as
+    R_Xᵀ(p − x_X) + c. With R_X = rotation(bias_roll, bias_pitch, −rotation) and x_X = R_X(c − offset)
+    that is rotation·p + offset in the plate (to first order), and the plate's roll and pitch read
+    ``tilt_bias_rad`` high (its yaw ``rotation_rad`` low). ``error`` None: square, where configured.
+    """
+    c = np.array([cam.top_tag_xy_m[0], cam.top_tag_xy_m[1], cam.top_tag_above_plate_m])
+    if error is None:
+        return np.eye(3), c
+    R = rotation(error.tilt_bias_rad[0], error.tilt_bias_rad[1], -error.rotation_rad)
+    return R, R @ (c - np.array([error.offset_m[0], error.offset_m[1], 0.0]))
+
+
+def rim_height_m(cfg: Config, scale: float = 1.0) -> float:
+    """How high the puck's rim circle must be for perception, ray-casting onto the configured height,
+    to read positions ``scale`` times too far from the camera's axis (level plate at its neutral height)."""
+    if not (scale > 0 and math.isfinite(scale)):
+        raise ValueError(f"camera scale must be a positive number, got {scale}")
+    h = cfg.camera.puck_above_plate_m
+    d = cfg.camera.height_above_base_m - neutral_plate_height_m(cfg.geometry, cfg.actuation.servos)
+    return d - (d - h) / scale
+
+
 def camera_matrix(cfg: Config) -> np.ndarray:
     c = cfg.camera
     return np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
@@ -75,7 +110,8 @@ def camera_matrix(cfg: Config) -> np.ndarray:
 class Renderer:
     """Renders frames of the rig; build once, call ``render`` per frame (not thread-safe)."""
 
-    def __init__(self, cfg: Config, seed: int = 0, noise_bank: int = 4):
+    def __init__(self, cfg: Config, seed: int = 0, noise_bank: int = 4, camera_error=None):
+        """``camera_error``: a randomised plant's ``CameraError`` (None: the configured geometry exactly)."""
         cam = cfg.camera
         self.cfg = cfg
         self.w, self.h = cam.width, cam.height
@@ -89,7 +125,15 @@ class Renderer:
         self.side_m = cfg.geometry.plate_side_m
         self.puck_r_m = cfg.geometry.puck_radius_m
         self.rng = np.random.default_rng(seed)
+        err = camera_error
+        self._tag_apart = err is not None and (
+            err.scale != 1.0 or err.rotation_rad != 0.0 or any(err.offset_m) or any(err.tilt_bias_rad)
+        )
+        self.tag_R, self.tag_xyz = tag_pose_in_plate(cam, err if self._tag_apart else None)
+        self.rim_m = rim_height_m(cfg, err.scale) if self._tag_apart else cam.puck_above_plate_m
         self._build_top_texture()
+        if self._tag_apart:
+            self._build_tag_texture()
         self.background = self._render_base()
         self._build_noise(noise_bank)
 
@@ -131,10 +175,49 @@ class Renderer:
         px, py = x0 + xx / k, y1 - yy / k
         shade = 1.0 - 0.12 * ((px + 0.1) ** 2 + (py - 0.1) ** 2) / (s * s)
         tex *= shade
-        # the tag (after shading: printed tags are matte and strongly contrasting)
-        _paste_tag(tex, cam.top_tag_id, cam.top_tag_size_m, to_px(np.array([tx, ty])), k, white=225.0)
+        # the tag (after shading: printed tags are matte and strongly contrasting); a tag glued askew
+        # is a plane of its own (``_build_tag_texture``)
+        if not self._tag_apart:
+            _paste_tag(tex, cam.top_tag_id, cam.top_tag_size_m, to_px(np.array([tx, ty])), k, white=225.0)
         self.top_tex = np.clip(tex, 0, 255).astype(np.uint8)
         self._tex_k = k
+
+    def _build_tag_texture(self) -> None:
+        """The top tag with its quiet zone as a texture of its own plane (its centre the plane's origin).
+
+        The texture is the crop of the top plate's texture that the tag would cover, on the same texel
+        grid, so a tag in its configured place renders as it does printed on the plate (perception's
+        tilt is sensitive to a tenth of a pixel at the tag's corners).
+        """
+        cam, k = self.cfg.camera, self._tex_k
+        x0, y1 = self._tex_origin
+        tx, ty = cam.top_tag_xy_m
+        half = cam.top_tag_size_m * 10 / 8 / 2
+        side = int(math.ceil(2 * half * k)) + 4
+        cu, cv_ = (tx - x0) * k, (y1 - ty) * k  # the tag centre on the top texture's grid
+        iu, iv = math.floor(cu - side / 2), math.floor(cv_ - side / 2)
+        tex = np.full((side, side), 225.0, np.float32)
+        _paste_tag(tex, cam.top_tag_id, cam.top_tag_size_m, np.array([cu - iu, cv_ - iv]), k, white=225.0)
+        self.tag_tex = np.clip(tex, 0, 255).astype(np.uint8)
+        # texture pixel (u, v) → tag plane (x, y): the plate's texel (u + iu, v + iv), less the tag's place
+        self._tag_A = np.array([[1 / k, 0, x0 + iu / k - tx], [0, -1 / k, y1 - iv / k - ty], [0, 0, 1]])
+        self._tag_quad = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+
+    def _draw_tag(self, img: np.ndarray, R: np.ndarray, c: np.ndarray) -> None:
+        R_tag = R @ self.tag_R
+        origin = c + R @ self.tag_xyz
+        Hm = self._plane_homography(R_tag, origin) @ self._tag_A
+        quad = self.project(origin + np.column_stack([self._tag_quad, np.zeros(4)]) @ R_tag.T)
+        u0, v0 = np.floor(quad.min(axis=0)).astype(int) - 1
+        u1, v1 = np.ceil(quad.max(axis=0)).astype(int) + 2
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, self.w), min(v1, self.h)
+        if u1 <= u0 or v1 <= v0:
+            return
+        T = np.array([[1, 0, -u0], [0, 1, -v0], [0, 0, 1]], float)
+        warped = cv2.warpPerspective(self.tag_tex, T @ Hm, (u1 - u0, v1 - v0), flags=cv2.INTER_LINEAR)
+        mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
+        cv2.fillConvexPoly(mask, np.round((quad - (u0, v0)) * 16).astype(np.int32), 255, cv2.LINE_8, 4)
+        cv2.copyTo(warped, mask, img[v0:v1, u0:u1])
 
     def _render_base(self) -> np.ndarray:
         """The base plane as the camera sees it (static): table, base plate, base tag, lighting."""
@@ -209,7 +292,7 @@ class Renderer:
     def puck_pixel(self, plate_rpy_rad, puck_xy_m, plate_xyz_m=None) -> np.ndarray:
         """Where the centre of the puck's rim circle appears (for tests)."""
         R, c = self.plate_pose(plate_rpy_rad, plate_xyz_m)
-        p = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], self.cfg.camera.puck_above_plate_m])
+        p = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], self.rim_m])
         return self.project(p)
 
     # ----- per frame --------------------------------------------------------------------------
@@ -243,6 +326,8 @@ class Renderer:
                     mask, np.round((poly - (u0, v0)) * 16).astype(np.int32), 255, cv2.LINE_8, 4
                 )
             cv2.copyTo(warped, mask, roi)
+        if self._tag_apart:
+            self._draw_tag(img, R, c)
         if puck_visible:
             self._draw_puck(img, R, c, puck_xy_m)
         if self._noise:
@@ -253,7 +338,7 @@ class Renderer:
         return img
 
     def _draw_puck(self, img: np.ndarray, R: np.ndarray, c: np.ndarray, puck_xy_m) -> None:
-        h = self.cfg.camera.puck_above_plate_m
+        h = self.rim_m
         p_rim = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], h])
         p_floor = c + R @ np.array([puck_xy_m[0], puck_xy_m[1], 0.0])
         depth = float(self.R_base_cam[:, 2] @ (p_rim - self.cam_pos))

@@ -6,7 +6,12 @@ services then follow the published clock). Around it:
 
 - servos: six XM430s emulated on a pseudo-terminal (``dynamixel_emu``), their
   goals, torque and errors wired to the Rig; ``--servo-link PATH`` names it;
-- camera: frames rendered from the truth at ``camera.fps`` of sim time;
+- camera: frames rendered from the truth at ``camera.fps`` of sim time, with the plant's camera
+  error: a randomised plant's calibration error drawn into the frames (``render.Renderer``) and
+  its latency beyond the nominal one (``sim.measurement.delay_s``, which the real pipeline's own
+  rendering, transfer and detection time stands for here) as a delay between a frame's capture and
+  its delivery; like a webcam's, its stamp is the delivery's. The rig is drawn from the seed as
+  the in-process env draws it (``physics.rig_rng``), so one seed is one plant on both paths;
 - SimTruth and Clock on the bus; faults (``cut``, ``wear``, ``servo_error``) and
   evaluation releases from the bus applied between physics steps.
 
@@ -18,9 +23,11 @@ wall clock and one following the sim clock agree.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
+from collections import deque
 
 from services.sim.dynamixel_emu import PtyLink, ServoBusEmulator, ServoReading
 from shared import schemas
@@ -31,6 +38,40 @@ log = logging.getLogger("softstewart.sim")
 CLOCK_HZ = 200.0  # Clock messages per simulated second
 TRUTH_HZ = 100.0  # SimTruth messages per simulated second
 HW_OVERLOAD = 1 << 5  # default bits of a servo_error fault that names none
+
+
+def camera_delay_s(cfg: Config, camera_error) -> float:
+    """How long a frame takes from capture to delivery on the bus path: the plant's camera latency
+    beyond the nominal one (0 for the nominal plant)."""
+    if camera_error is None:
+        return 0.0
+    return max(0.0, float(camera_error.delay_s) - cfg.sim.measurement.delay_s)
+
+
+class DelayedFrames:
+    """What the camera captured, held until ``delay_s`` after its capture (pure: no bus, no clock)."""
+
+    def __init__(self, delay_s: float):
+        if not (delay_s >= 0 and math.isfinite(delay_s)):
+            raise ValueError(f"frame delay must be a finite non-negative number of seconds, got {delay_s}")
+        self.delay_s = float(delay_s)
+        self._held: deque = deque()
+
+    def capture(self, t_s: float, snapshot) -> None:
+        self._held.append((t_s + self.delay_s, snapshot))
+
+    def next_due_s(self) -> float:
+        return self._held[0][0] if self._held else math.inf
+
+    def due(self, t_s: float) -> list:
+        """The snapshots due by ``t_s``, oldest first (removed)."""
+        out = []
+        while self._held and self._held[0][0] <= t_s:
+            out.append(self._held.popleft()[1])
+        return out
+
+    def __len__(self) -> int:
+        return len(self._held)
 
 
 class RigServos:
@@ -82,9 +123,7 @@ class SimServer:
         clock_hz: float = CLOCK_HZ,
         truth_hz: float = TRUTH_HZ,
     ):
-        import numpy as np
-
-        from services.sim.physics import Rig
+        from services.sim.physics import Rig, rig_rng
         from shared.bus import Publisher, Subscriber, declare_alive
 
         self.cfg = cfg
@@ -92,7 +131,7 @@ class SimServer:
         if not self.rtf >= 0:
             raise ValueError(f"real-time factor must be >= 0, got {self.rtf}")
         seed = cfg.sim.seed if seed is None else seed
-        self.rig = Rig(cfg, np.random.default_rng(seed))
+        self.rig = Rig(cfg, rig_rng(seed))
         self.rig.place_puck(cfg.sim.start_xy_m if start_xy_m is None else start_xy_m)
         for i in range(6):
             self.rig.set_torque(i, False)  # servos power up with torque off
@@ -103,10 +142,12 @@ class SimServer:
         self.epoch_ns = time.time_ns()
         self.periods = {"clock": 1.0 / clock_hz, "truth": 1.0 / truth_hz}
         self.renderer = None
+        cam_err = self.rig.params.camera
+        self.frames = DelayedFrames(camera_delay_s(cfg, cam_err))
         if camera:
             from services.sim.render import Renderer
 
-            self.renderer = Renderer(cfg, seed=seed)
+            self.renderer = Renderer(cfg, seed=seed, camera_error=cam_err)
             self.periods["frame"] = 1.0 / cfg.camera.fps
         self.counters = {
             "frames": 0,
@@ -217,11 +258,14 @@ class SimServer:
                     torque_on=torque,
                 )
             )
-        elif what == "frame":
+        elif what == "frame":  # captured now, delivered after the camera's delay
+            self.frames.capture(truth.t_s, (truth.plate_rpy_rad, truth.puck_xy_m, float(truth.plate_z_m)))
+            self._deliver_frames()
+
+    def _deliver_frames(self) -> None:
+        for rpy, xy, z in self.frames.due(self.rig.t_s + self.rig.h / 2):
             t0 = time.perf_counter()
-            img = self.renderer.render(
-                truth.plate_rpy_rad, truth.puck_xy_m, (0.0, 0.0, float(truth.plate_z_m))
-            )
+            img = self.renderer.render(rpy, xy, (0.0, 0.0, z))
             ms = (time.perf_counter() - t0) * 1e3
             self.counters["render_ms_max"] = max(self.counters["render_ms_max"], round(ms, 2))
             self.counters["frames"] += 1
@@ -244,7 +288,7 @@ class SimServer:
                 except queue.Empty:
                     break
             target = float("inf") if self.rtf == 0 else sim0 + (time.monotonic() - wall0) * self.rtf
-            t_event = min(next_t.values())
+            t_event = min(min(next_t.values()), self.frames.next_due_s())
             if target < t_event - h / 2:
                 # ahead of the wall clock: sleep until the next event is due (bounded, so stop is seen)
                 stop.wait(min(0.01, (t_event - target) / self.rtf))
@@ -254,6 +298,8 @@ class SimServer:
                 with self.lock:
                     rig.step(dt)
             now = rig.t_s
+            if len(self.frames):
+                self._deliver_frames()
             for what, t in next_t.items():
                 if t <= now + h / 2:
                     period = self.periods[what]
