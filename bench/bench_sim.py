@@ -8,7 +8,10 @@ measurement or reward), and of the env closed-loop with the PD baseline;
 and each one's CPU milliseconds per step (process time), which a loaded
 host disturbs far less than the wall-clock rates.
 
-    .venv/bin/python bench/bench_sim.py [--steps 500] [--repeats 7]
+    .venv/bin/python bench/bench_sim.py [--steps 500] [--repeats 7] [--code DIR]
+
+``--code DIR`` measures the simulator of another checkout (an older commit's worktree) with this
+bench, so two commits compare in one session, alternating, on the same measurement.
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
 
 def _actions(n: int, seed: int = 0) -> np.ndarray:
@@ -78,6 +82,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=500, help="control steps per repeat")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--code", default=None, metavar="DIR",
+                    help="measure the simulator code of this checkout instead (e.g. a worktree of an older commit)")
     ap.add_argument("--record", default=None, metavar="NAME",
                     help="also write the figures to docs/results/records/NAME.json")
     argv = sys.argv[1:]
@@ -87,8 +93,20 @@ def main() -> None:
     if args.record is not None and not results.valid_id(args.record):
         ap.error(f"--record {args.record!r}: use lower-case letters, digits and '-'")
     machine_text = results.machine() if args.record else ""
+    code = REPO
+    if args.code is not None and args.record is not None:
+        ap.error("--record writes this checkout's commit: measure another checkout's code without it")
+    if args.code is not None:
+        code = Path(args.code).resolve()
+        if not (code / "services" / "sim" / "physics.py").is_file():
+            ap.error(f"--code {args.code}: no services/sim/physics.py there")
+        sys.path.insert(0, str(code))
 
+    from services.sim import physics
     from shared.config import load_config
+
+    if Path(physics.__file__).resolve().parents[2] != code:
+        ap.error(f"the simulator imported from {physics.__file__}, not from {code}")
 
     cfg = load_config("center")
     out: dict = {
@@ -116,6 +134,8 @@ def main() -> None:
     out["meets_target"] = out["env_steps_per_s"] >= 1000
     out["load_avg_1min"] = round(os.getloadavg()[0], 2)  # other processes sharing the CPU skew the figures
     out["cpus"] = os.cpu_count()
+    out["commit"] = results.commit(code)  # which code the figures belong to (+dirty: uncommitted changes)
+    out["machine"] = results.machine()
     if args.record:
         rows = [{"part": name, "median": out[f"{name}_steps_per_s"], "best": out[f"{name}_steps_per_s_best"]}
                 for name in ("env", "rig", "env_pd")]

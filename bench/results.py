@@ -244,12 +244,12 @@ def machine() -> str:
     return text + f", load {os.getloadavg()[0]:.1f} at the start"
 
 
-def commit() -> str:
-    """The checked-out commit (with ``+dirty`` when the tree has uncommitted changes)."""
+def commit(repo: Path = REPO) -> str:
+    """The checked-out commit of ``repo`` (with ``+dirty`` when its tree has uncommitted changes)."""
     try:
-        h = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+        h = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
                            timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
                                capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"

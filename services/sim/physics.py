@@ -650,12 +650,12 @@ class Rig:
     def _chunk(self, n: int) -> RigTrace:
         sc = self.cfg.sim.strut
         pos = self._servo_trajectory(n)
-        cut = self.cut_stiffness < 1.0
         key = (
             round(self.wear, 3),
             self.buckled.tobytes(),
             self.cut_stiffness.tobytes(),
-            (self._in_tension & cut).tobytes(),  # only a cut strut cares which way it is loaded
+            # only a cut strut cares which way it is loaded
+            (self._in_tension & (self.cut_stiffness < 1.0)).tobytes() if self._cut_any else None,
             self._torque.tobytes(),
         )
         if key != self._weights_key:
@@ -740,7 +740,7 @@ class Rig:
             )
             self._bow = np.where(self.buckled, np.sign(self._buckle_bias_m), 0.0)
             self._bow_ref_m = np.where(snapped, self._actual_lengths(), self._bow_ref_m)
-        if self.buckled.any():
+        if self.buckled.tobytes() != _NONE_TRUE:
             self._buckle_step(n * self.h, rest_end, weights)
         # loads (servo currents, heating) are computed when asked for, when a cut strut needs to
         # know which way it is loaded, and about once a sim second for the thermal model
