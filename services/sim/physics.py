@@ -151,6 +151,17 @@ class RigTrace:
     plate_rpy_rad: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
+class _Full(NamedTuple):
+    neutral: np.ndarray
+    dir_rad: np.ndarray
+    rate: np.ndarray
+    rest0: np.ndarray
+    play_r: np.ndarray | None  # (3, n, 6)
+    creep_pw: np.ndarray  # (n, 1)
+    creep_ipw: np.ndarray
+    creep_bpw: np.ndarray
+
+
 class _Modal(NamedTuple):
     M: np.ndarray  # (3, 6) strut lengths → static target (first order)
     Q: np.ndarray  # (9, 3) the first-order target's outer product → second-order correction
@@ -261,7 +272,7 @@ class Rig:
         self._play_y = np.zeros((3, 6))
         self._creep_z = np.zeros(6)
         self._creep_a = math.exp(-self.h / sc.creep_tau_s)
-        self._creep_cache: dict[int, np.ndarray] = {}
+        self._full_cache: dict[int, _Full] = {}
         self._modal_key = None
         self._times_cache: dict[int, np.ndarray] = {}
         self._decay_cache: dict[int, np.ndarray] = {}
@@ -486,6 +497,7 @@ class Rig:
         p = self.params
         self._rate = rate * p.rate_scale
         self._rest0 = nom * p.nominal_scale + self._cut_sag_m
+        self._full_cache = {}  # rate and rest0 spelled out per chunk length
 
     def _strut_weights(self) -> np.ndarray:
         sc = self.cfg.sim.strut
@@ -588,28 +600,23 @@ class Rig:
         """Rest lengths (n, 6) along a monotone servo path: stroke, hysteresis, creep, cut transmission."""
         sc = self.cfg.sim.strut
         p = self.params
-        theta = pos - self.neutral
-        theta *= self._dir_rad
-        x = hsa.stroke(theta, self._rate, sc.stroke_end_ext_rad, sc.stroke_end_con_rad)
+        f = self._full(len(pos))
+        theta = pos - f.neutral
+        theta *= f.dir_rad
+        x = hsa.stroke(theta, f.rate, sc.stroke_end_ext_rad, sc.stroke_end_con_rad)
         if self._play_r is not None:
-            x_h, self._play_y = hsa.play_mix(x, self._x_last, self._play_y, self._play_r, hsa.PLAY_W)
+            x_h, self._play_y = hsa.play_mix(x, self._x_last, self._play_y, f.play_r, hsa.PLAY_W)
         else:
             x_h = x
         self._x_last = x[-1]
         beta = p.creep_frac
         if beta > 0:
             # z_k = a z_{k-1} + (1 - a) h_k over the chunk: z = a^k (z0 + (1 - a) Σ_j a^-j h_j)
-            n = len(pos)
-            c = self._creep_cache.get(n)
-            if c is None:
-                pw = (self._creep_a ** np.arange(1, n + 1))[:, None]
-                c = self._creep_cache[n] = (pw, (1.0 - self._creep_a) / pw, beta * pw)
-            pw, ipw, bpw = c
-            s = x_h * ipw
-            np.cumsum(s, axis=0, out=s)
+            s = x_h * f.creep_ipw
+            np.add.accumulate(s, axis=0, out=s)  # np.cumsum, without its wrapper
             s += self._creep_z
-            self._creep_z = pw[-1] * s[-1]
-            s *= bpw
+            self._creep_z = f.creep_pw[-1] * s[-1]
+            s *= f.creep_bpw
             ext = (1.0 - beta) * x_h
             ext += s
         else:
@@ -617,8 +624,30 @@ class Rig:
         if self._cut_any:
             tx = np.where(ext > 0.0, sc.cut_extension_transmission, sc.cut_contraction_transmission)
             ext = np.where(self.cut_stiffness < 1.0, ext * tx, ext)
-        ext += self._rest0
+        ext += f.rest0
         return ext
+
+    def _full(self, n: int) -> _Full:
+        """The chunk's per-strut constants spelled out to (n, 6): numpy is several times slower on a
+        broadcast operand than on a whole array of these sizes (same numbers)."""
+        f = self._full_cache.get(n)
+        if f is None:
+            def full(row):
+                return np.ascontiguousarray(np.broadcast_to(row, (n, 6)), dtype=float)
+
+            pw = (self._creep_a ** np.arange(1, n + 1))[:, None]
+            beta = self.params.creep_frac
+            f = self._full_cache[n] = _Full(
+                neutral=full(self.neutral),
+                dir_rad=full(self._dir_rad),
+                rate=full(self._rate),
+                rest0=full(self._rest0),
+                play_r=None if self._play_r is None else np.stack([full(r) for r in self._play_r]),
+                creep_pw=pw,
+                creep_ipw=full((1.0 - self._creep_a) / pw),
+                creep_bpw=full(beta * pw),
+            )
+        return f
 
     def _targets(self, rest: np.ndarray, md: _Modal) -> np.ndarray:
         """The plate's static target (n, 3) for rest lengths (n, 6)."""
@@ -630,21 +659,24 @@ class Rig:
                 + self._buckle_noise_m
                 + self._buckle_bias_m
             )
-        q1 = (eff - md.len0) @ md.M.T
-        n = len(q1)
-        qq = (q1[:, :, None] * q1[:, None, :]).reshape(n, 9)
-        t = qq @ md.Q
+        n = len(eff)
+        len0 = md.pw_cache.get(("len0", n))
+        if len0 is None:
+            len0 = md.pw_cache[("len0", n)] = np.ascontiguousarray(np.broadcast_to(md.len0, (n, 6)))
+        q1 = (eff - len0) @ md.MT
+        # q1 ⊗ q1 per substep, built as (3, 3, n): numpy is much faster along the long axis
+        q1t = np.ascontiguousarray(q1.T)
+        qq = q1t[:, None, :] * q1t[None, :, :]
+        t = qq.reshape(9, n).T @ md.Q
         t += q1
-        f = qq[:, 0] + qq[:, 4]  # roll² + pitch²
+        f = qq[0, 0] + qq[1, 1]  # roll² + pitch²
         f *= sc.bend_stiffening_per_rad2
         np.subtract(1.0, f, out=f)
-        t[:, :2] *= f[:, None]
+        t[:, 0] *= f
+        t[:, 1] *= f
         pk = self.puck
-        t += (
-            self.offset3[0] - self._puck_mg * pk.y * md.compliance[0],
-            self.offset3[1] + self._puck_mg * pk.x * md.compliance[1],
-            0.0,
-        )
+        t[:, 0] += self.offset3[0] - self._puck_mg * pk.y * md.compliance[0]
+        t[:, 1] += self.offset3[1] + self._puck_mg * pk.x * md.compliance[1]
         return t
 
     def _chunk(self, n: int) -> RigTrace:
@@ -677,12 +709,17 @@ class Rig:
         pw = md.pw_cache.get(n)
         if pw is None:
             pw = md.pw_cache[n] = md.a[None, :] ** np.arange(1, n + 1)[:, None]
+            md.pw_cache[("beta", n)] = np.ascontiguousarray(np.broadcast_to(md.beta, (n, 3)))
+            md.pw_cache[("omega2", n)] = np.ascontiguousarray(np.broadcast_to(md.omega2, (n, 3)))
+            md.pw_cache[("lam_sq", n)] = np.ascontiguousarray(np.broadcast_to(md.lam_sq, (n, 3)))
+        # the modes' constants spelled out to (n, 3), as for the struts (``_full``)
+        beta_n, omega2_n = md.pw_cache[("beta", n)], md.pw_cache[("omega2", n)]
         m0 = (md.lam2 * self.q - self.qd) / md.dlam
-        m = pw * (m0 + md.beta * np.cumsum(target / pw, axis=0))
+        m = pw * (m0 + beta_n * np.add.accumulate(target / pw, axis=0))
         q = 2.0 * m.real
         # q'' = ω²(u − q) − 2ζω q' = ω² u + 2 Re(λ² m), since λ² = −2ζωλ − ω²
-        qdd = 2.0 * (md.lam_sq * m).real
-        qdd += md.omega2 * target
+        qdd = 2.0 * (md.pw_cache[("lam_sq", n)] * m).real
+        qdd += omega2_n * target
         roll, pitch = q[:, 0], q[:, 1]
         yaw = np.hypot(roll, pitch)
         yaw *= self.params.yaw_per_tilt
