@@ -534,18 +534,20 @@ class Rig:
         return target - np.where(self._torque, driven, limp)
 
     def _decay(self, n: int) -> np.ndarray:
-        """exp(-kp t) at the substep end times, as a column (n, 1)."""
+        """exp(-kp t) at the substep end times, for every servo (n, 6)."""
         d = self._decay_cache.get(n)
         if d is None:
-            d = self._decay_cache[n] = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))[:, None]
+            d = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))[:, None]
+            d = self._decay_cache[n] = np.ascontiguousarray(np.broadcast_to(d, (n, 6)))
         return d
 
     def _ramp(self, n: int, rate: float) -> np.ndarray:
-        """rate · t at the substep end times, as a column (n, 1)."""
+        """rate · t at the substep end times, for every servo (n, 6)."""
         key = (n, rate)
         r = self._decay_cache.get(key)
         if r is None:
-            r = self._decay_cache[key] = rate * self._times(n)[:, None]
+            r = np.ascontiguousarray(np.broadcast_to(rate * self._times(n)[:, None], (n, 6)))
+            self._decay_cache[key] = r
         return r
 
     def _times(self, n: int) -> np.ndarray:
@@ -733,11 +735,13 @@ class Rig:
         puck = self.puck
         hc = self._com_h
         a_roll, a_pitch = qdd[:, 0], qdd[:, 1]
-        gx = G_MPS2 * sin[:, 1]
+        g = np.empty((4, n))  # the puck's drive: in-plane gravity x, y and the normal acceleration (twice)
+        gx, gy, gn = g[0], g[1], g[2]
+        np.multiply(G_MPS2, sin[:, 1], out=gx)
         gx -= a_pitch * hc
-        gy = a_roll * hc
+        np.multiply(a_roll, hc, out=gy)
         gy -= gcp * sin[:, 0]
-        gn = gcp * cos[:, 0]
+        np.multiply(gcp, cos[:, 0], out=gn)
         gn += qdd[:, 2]
         gn += a_roll * puck.y
         gn -= a_pitch * puck.x
@@ -746,10 +750,13 @@ class Rig:
             # static friction holds all chunk long: nothing moves
             xy = np.broadcast_to(np.array([puck.x, puck.y]), (n, 2))
         else:
+            g[3] = gn
             xs: list[float] = []
             ys: list[float] = []
-            puck.advance(gx, gy, gn, xs, ys)
-            xy = np.array((xs, ys)).T
+            puck.advance_stacked(g, xs, ys)
+            xy = np.empty((n, 2))
+            xy[:, 0] = xs
+            xy[:, 1] = ys
 
         # commit state
         travel = float(np.abs(pos[-1] - self.pos_ticks).sum()) * RAD_PER_TICK  # monotone: |end − start|

@@ -70,6 +70,7 @@ class PuckModel:
         self.dt_s = dt_s
         self.x = self.y = self.vx = self.vy = 0.0
         self.wall_hits = 0
+        self._coef: dict[int, np.ndarray] = {}
 
     def place(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0) -> None:
         if not inside(x, y, self.p.apothem_m, tol=1e-9):
@@ -92,14 +93,21 @@ class PuckModel:
 
         ``xs``/``ys``, when given, receive the position after every substep.
         """
+        self.advance_stacked(np.array((gx, gy, gn, gn), dtype=float), xs, ys)
+
+    def advance_stacked(self, g: np.ndarray, xs: list | None = None, ys: list | None = None) -> None:
+        """``advance`` with its drive stacked as rows (4, n): gx, gy, gn, gn (what the simulator builds)."""
         p = self.p
         h = self.dt_s
-        kh = p.k_accel * h
-        # per-substep velocity increments and friction limits, computed vectorised up front
-        coef = np.array(
-            [kh, kh, p.k_accel * p.mu_static * h, (p.k_accel * p.mu_kinetic + p.rolling_resistance) * h]
-        )
-        ax, ay, ls, lk = (coef[:, None] * np.array((gx, gy, gn, gn))).tolist()
+        n = g.shape[1]
+        # per-substep velocity increments and friction limits, computed vectorised up front (the
+        # coefficients spelled out to the whole array: numpy is slower on a broadcast operand)
+        coef = self._coef.get(n)
+        if coef is None:
+            kh = p.k_accel * h
+            c = np.array([kh, kh, p.k_accel * p.mu_static * h, (p.k_accel * p.mu_kinetic + p.rolling_resistance) * h])
+            coef = self._coef[n] = np.ascontiguousarray(np.broadcast_to(c[:, None], (4, n)))
+        ax, ay, ls, lk = (coef * g).tolist()
         e1 = 1.0 + p.restitution
         keep_t = 1.0 - p.wall_friction
         A = p.apothem_m
