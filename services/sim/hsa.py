@@ -76,25 +76,23 @@ def play(x: np.ndarray, x_prev: np.ndarray, y0: np.ndarray, radii: np.ndarray) -
 def play_mix(x: np.ndarray, x_prev: np.ndarray, y0: np.ndarray, radii: np.ndarray, w: float):
     """The Prandtl-Ishlinskii output (1 − k·w)·x + w·Σ plays over a monotone stretch, and the plays' end
     states: the same numbers as summing ``play``'s output, in fewer array passes (a sign flip is exact).
+
+    ``radii`` (k, 6), or spelled out to (k, n, 6) (faster: numpy is slower on a broadcast operand).
     """
     s = np.where(x[-1] >= x_prev, 1.0, -1.0)
     sx = s * x
-    sy0 = s * y0
-    acc = None
-    for k in range(len(radii)):  # z_k = s·y_k = max(s·y0_k, s·x − r_k)
-        z = sx - radii[k]
-        np.maximum(z, sy0[k], out=z)
-        sy0[k] = z[-1]
-        if acc is None:
-            acc = z
-        else:
-            acc += z
+    z = sx - (radii[:, None, :] if radii.ndim == 2 else radii)  # (k, n, 6): z_k = s·y_k
+    np.maximum(z, (s * y0)[:, None, :], out=z)
+    acc = z[0] + z[1] if len(z) > 1 else z[0].copy()
+    for k in range(2, len(z)):
+        acc += z[k]
     acc *= w
-    sx *= 1.0 - len(radii) * w
+    sx *= 1.0 - len(z) * w
     sx += acc
     sx *= s
-    sy0 *= s
-    return sx, sy0
+    y_end = z[:, -1]
+    y_end *= s
+    return sx, y_end
 
 
 def wear_stiffness(cfg: StrutConfig, wear: float) -> float:

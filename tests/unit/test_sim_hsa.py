@@ -81,6 +81,19 @@ def test_extension_per_radian_falls_toward_the_ends_of_travel():
     assert slope[np.argmin(np.abs(theta + 3.0))] < 0.3 * 0.0123  # and of contraction
 
 
+def test_the_simulators_play_mix_is_the_sum_of_the_play_operators():
+    rng = np.random.default_rng(4)
+    radii = hsa.PLAY_FRACS[:, None] * rng.uniform(0.5e-3, 1.5e-3, 6)
+    x_prev, y0 = rng.normal(0, 1e-3, 6), rng.normal(0, 5e-4, (3, 6))
+    # monotone per column, rising or falling, some far enough to engage the plays and some not
+    x = x_prev + np.cumsum(rng.uniform(0, 3e-5, (50, 6)), axis=0) * np.array([1, -1, 1, -1, 0.01, -0.01])
+    y = hsa.play(x, x_prev, y0, radii)
+    want = (1.0 - 3.0 * hsa.PLAY_W) * x + hsa.PLAY_W * (y[:, 0] + y[:, 1] + y[:, 2])
+    for r in (radii, np.broadcast_to(radii[:, None, :], (3, 50, 6)).copy()):
+        got, y_end = hsa.play_mix(x, x_prev, y0, r, hsa.PLAY_W)
+        assert np.array_equal(got, want) and np.array_equal(y_end, y[-1])
+
+
 def test_intact_struts_draw_a_rate_independent_hysteresis_loop(cfg):
     chain = _chain(cfg)
     no_creep = replace(cfg, **{"sim.strut.creep_frac": 0.0})
