@@ -249,6 +249,7 @@ class Rig:
         self.wear = sc.wear
         self.pos_ticks = self.neutral.copy()
         self.goal_ticks = self.neutral.astype(np.int64)
+        self._goal_f = self.goal_ticks.astype(float)
         self._torque = np.ones(6, bool)
         self._hw_error = np.zeros(6, np.uint8)
         self._temp_c = np.full(6, _AMBIENT_C)
@@ -373,6 +374,7 @@ class Rig:
         if not np.all(np.isfinite(t)):
             raise ValueError("goal ticks must be finite")
         self.goal_ticks = np.rint(t).astype(np.int64)
+        self._goal_f = self.goal_ticks.astype(float)  # the physics' copy (int64 − float arrays is slower)
 
     def set_torque(self, servo_index: int, on: bool) -> None:
         self._check_index(servo_index)
@@ -510,7 +512,7 @@ class Rig:
         kp = sc.servo_kp_per_s
         rate = sc.servo_rate_rad_s * TICKS_PER_RAD
         all_on = self._torque.tobytes() == _ALL_TRUE
-        target = self.goal_ticks if all_on else np.where(self._torque, self.goal_ticks, self.neutral)
+        target = self._goal_f if all_on else np.where(self._torque, self._goal_f, self.neutral)
         e0 = target - self.pos_ticks
         ae = np.abs(e0)
         elin = rate / kp
