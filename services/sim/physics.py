@@ -210,6 +210,11 @@ def _jacobians(geo: StewartGeometry) -> tuple[np.ndarray, np.ndarray]:
     return J, H
 
 
+def _max_neighbour_extension(L: list) -> float:
+    """max over struts of hsa.neighbour_extension (six floats, ring neighbours)."""
+    return max(L[i] - 0.5 * (L[i - 1] + L[(i + 1) % 6]) for i in range(6))
+
+
 def rig_rng(seed: int) -> np.random.Generator:
     """The Rig's generator for a run's seed: the in-process env and ``sim serve`` both draw their plant
     (and the physics' noise) from it, so one seed is one rig on either path."""
@@ -236,7 +241,6 @@ class Rig:
         self.geometry = StewartGeometry(cfg.geometry, sc.new_nominal_len_m)
         self.L0 = self.geometry.ik(0.0, 0.0)
         self.J, self._H = _jacobians(self.geometry)  # (6, 3) and the halved Hessians (9, 6)
-        self._neighbour = hsa.neighbour_extension(np.eye(6)).T  # (6, 6): lengths → neighbour_extension
         self.K0 = np.diag(self.J.T @ self.J).copy()
         c = p.roll_pitch_coupling
         self.C = np.array([[1.0, c, 0.0], [c, 1.0, 0.0], [0.0, 0.0, 1.0]])  # roll/pitch coupling
@@ -761,7 +765,8 @@ class Rig:
             xy[:, 1] = ys
 
         # commit state
-        travel = float(np.abs(pos[-1] - self.pos_ticks).sum()) * RAD_PER_TICK  # monotone: |end − start|
+        # monotone: |end − start| (six floats: plain Python is cheaper than numpy, and sums in the same order)
+        travel = sum(abs(a - b) for a, b in zip(pos[-1].tolist(), self.pos_ticks.tolist(), strict=True)) * RAD_PER_TICK
         self.pos_ticks = pos[-1]
         rest_end = rest[-1]
         self._rest_len = rest_end
@@ -773,8 +778,9 @@ class Rig:
             if abs(self.wear - self._wear_coef) > 1e-4:  # ~1 µm of nominal length: not every chunk
                 self._update_rest_coef()
         was = self.buckled
-        # neighbour_extension(rest_end).max() > buckle_extension_m, by a cheaper, conservative product
-        if buckled_any or float((self._neighbour @ rest_end).max()) > sc.buckle_extension_m - 1e-9:
+        # neighbour_extension(rest_end).max() > buckle_extension_m, in plain Python (conservatively: the
+        # exact latch decides)
+        if buckled_any or _max_neighbour_extension(rest_end.tolist()) > sc.buckle_extension_m - 1e-9:
             self.buckled = hsa.update_buckled(rest_end, was, sc)
         if self.buckled is not was and (self.buckled != was).any():
             snapped = self.buckled & ~was
