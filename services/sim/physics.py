@@ -74,6 +74,8 @@ from shared.config import Config
 from shared.kinematics import RAD_PER_TICK, StewartGeometry, hexagon_apothem
 
 TICKS_PER_RAD = 1.0 / RAD_PER_TICK
+_ALL_TRUE = np.ones(6, bool).tobytes()
+_NONE_TRUE = np.zeros(6, bool).tobytes()
 
 # XM430-W350-T: 4.1 N·m stall at 2.3 A; idle draw; thermal model of the motor housing
 _KT_NM_PER_A = 4.1 / 2.3
@@ -149,6 +151,17 @@ class RigTrace:
     plate_rpy_rad: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
+class _Full(NamedTuple):
+    neutral: np.ndarray
+    dir_rad: np.ndarray
+    rate: np.ndarray
+    rest0: np.ndarray
+    play_r: np.ndarray | None  # (3, n, 6)
+    creep_pw: np.ndarray  # (n, 1)
+    creep_ipw: np.ndarray
+    creep_bpw: np.ndarray
+
+
 class _Modal(NamedTuple):
     M: np.ndarray  # (3, 6) strut lengths → static target (first order)
     Q: np.ndarray  # (9, 3) the first-order target's outer product → second-order correction
@@ -162,6 +175,9 @@ class _Modal(NamedTuple):
     pw_cache: dict
     omega2: np.ndarray  # (3,) ω²
     lam_sq: np.ndarray  # (3,) λ²
+    MT: np.ndarray  # (6, 3) M transposed, contiguous
+    len0: np.ndarray  # (6,) the lengths at which the static target is level: L0 + sag
+    dlam: complex | np.ndarray  # λ̄ − λ
 
 
 _JAC_CACHE: dict = {}
@@ -192,6 +208,17 @@ def _jacobians(geo: StewartGeometry) -> tuple[np.ndarray, np.ndarray]:
     H = 0.5 * Hs.reshape(9, 6)  # ½ qᵀ H q per strut = (q ⊗ q) @ H
     _JAC_CACHE[key] = (J, H)
     return J, H
+
+
+def _max_neighbour_extension(L: list) -> float:
+    """max over struts of hsa.neighbour_extension (six floats, ring neighbours)."""
+    return max(L[i] - 0.5 * (L[i - 1] + L[(i + 1) % 6]) for i in range(6))
+
+
+def rig_rng(seed: int) -> np.random.Generator:
+    """The Rig's generator for a run's seed: the in-process env and ``sim serve`` both draw their plant
+    (and the physics' noise) from it, so one seed is one rig on either path."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(2)[0])
 
 
 class Rig:
@@ -226,6 +253,7 @@ class Rig:
         self.wear = sc.wear
         self.pos_ticks = self.neutral.copy()
         self.goal_ticks = self.neutral.astype(np.int64)
+        self._goal_f = self.goal_ticks.astype(float)
         self._torque = np.ones(6, bool)
         self._hw_error = np.zeros(6, np.uint8)
         self._temp_c = np.full(6, _AMBIENT_C)
@@ -249,7 +277,7 @@ class Rig:
         self._play_y = np.zeros((3, 6))
         self._creep_z = np.zeros(6)
         self._creep_a = math.exp(-self.h / sc.creep_tau_s)
-        self._creep_cache: dict[int, np.ndarray] = {}
+        self._full_cache: dict[int, _Full] = {}
         self._modal_key = None
         self._times_cache: dict[int, np.ndarray] = {}
         self._decay_cache: dict[int, np.ndarray] = {}
@@ -266,6 +294,7 @@ class Rig:
         self._weights = self._strut_weights()
         self._loads_fresh = True
         self.trace = RigTrace()
+        self._chunk_n = self._chunk_limit()
         # start at rest in the static equilibrium of the neutral servos (sag and wear included)
         self._buckled_any = False
         self.q = self._targets(self._rest0[None, :], self._modal(self._weights))[0]
@@ -349,6 +378,7 @@ class Rig:
         if not np.all(np.isfinite(t)):
             raise ValueError("goal ticks must be finite")
         self.goal_ticks = np.rint(t).astype(np.int64)
+        self._goal_f = self.goal_ticks.astype(float)  # the physics' copy (int64 − float arrays is slower)
 
     def set_torque(self, servo_index: int, on: bool) -> None:
         self._check_index(servo_index)
@@ -444,8 +474,9 @@ class Rig:
         n = int(math.floor(self._debt_s / self.h + 1e-6))
         self._debt_s = max(0.0, self._debt_s - n * self.h)
         traces = []
+        limit = self._chunk_n
         while n > 0:
-            m = min(n, self._chunk_limit())
+            m = min(n, limit)
             traces.append(self._chunk(m))
             n -= m
         if len(traces) == 1:
@@ -472,6 +503,7 @@ class Rig:
         p = self.params
         self._rate = rate * p.rate_scale
         self._rest0 = nom * p.nominal_scale + self._cut_sag_m
+        self._full_cache = {}  # rate and rest0 spelled out per chunk length
 
     def _strut_weights(self) -> np.ndarray:
         sc = self.cfg.sim.strut
@@ -481,33 +513,48 @@ class Rig:
     def _servo_trajectory(self, n: int) -> np.ndarray:
         """Servo positions (n, 6) in ticks at the end of each substep, goal held constant."""
         sc = self.cfg.sim.strut
-        t = self._times(n)[:, None]
         kp = sc.servo_kp_per_s
         rate = sc.servo_rate_rad_s * TICKS_PER_RAD
-        all_on = bool(self._torque.all())
-        target = self.goal_ticks if all_on else np.where(self._torque, self.goal_ticks, self.neutral)
+        all_on = self._torque.tobytes() == _ALL_TRUE
+        target = self._goal_f if all_on else np.where(self._torque, self._goal_f, self.neutral)
         e0 = target - self.pos_ticks
         ae = np.abs(e0)
         elin = rate / kp
+        decay = self._decay(n)
         if all_on and ae.max() <= elin:  # the common case: every servo within its linear band
-            return target - e0 * self._decay(n)[:, None]
+            return target - e0 * decay
         # ramp at the rate limit until the error is within the linear band (at t1), then decay
         # exponentially: e = sgn·(max(ramp − elin, 0) + min(|e0|, elin)·min(1, exp(−kp·(t − t1))))
         t1 = np.maximum(0.0, (ae - elin) / rate)
-        ramp = np.maximum((ae - elin) - rate * t, 0.0)
-        tail = np.minimum(1.0, self._decay(n)[:, None] * np.exp(np.minimum(kp * t1, 600.0)))
-        driven = np.sign(e0) * (ramp + np.minimum(ae, elin) * tail)
+        ramp = (ae - elin) - self._ramp(n, rate)
+        np.maximum(ramp, 0.0, out=ramp)
+        tail = decay * np.exp(np.minimum(kp * t1, 600.0))
+        np.minimum(tail, 1.0, out=tail)
+        tail *= np.minimum(ae, elin)
+        ramp += tail
+        ramp *= np.sign(e0)  # driven
         if all_on:
-            return target - driven
-        limp = e0 * np.exp(-t / sc.limp_tau_s)
+            return target - ramp
+        driven = ramp
+        limp = e0 * np.exp(-self._times(n)[:, None] / sc.limp_tau_s)
         return target - np.where(self._torque, driven, limp)
 
     def _decay(self, n: int) -> np.ndarray:
-        """exp(-kp t) at the substep end times (n,)."""
+        """exp(-kp t) at the substep end times, for every servo (n, 6)."""
         d = self._decay_cache.get(n)
         if d is None:
-            d = self._decay_cache[n] = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))
+            d = np.exp(-self.cfg.sim.strut.servo_kp_per_s * self._times(n))[:, None]
+            d = self._decay_cache[n] = np.ascontiguousarray(np.broadcast_to(d, (n, 6)))
         return d
+
+    def _ramp(self, n: int, rate: float) -> np.ndarray:
+        """rate · t at the substep end times, for every servo (n, 6)."""
+        key = (n, rate)
+        r = self._decay_cache.get(key)
+        if r is None:
+            r = np.ascontiguousarray(np.broadcast_to(rate * self._times(n)[:, None], (n, 6)))
+            self._decay_cache[key] = r
+        return r
 
     def _times(self, n: int) -> np.ndarray:
         """Substep end times (n,) relative to the chunk start."""
@@ -552,7 +599,8 @@ class Rig:
         beta = b1 * (a - 1.0) / lam
         self._modal_key = key
         self._modal_cache = _Modal(
-            M, Q.reshape(9, 3), sag, compliance, omega, lam, lam2, a, beta, {}, omega**2, lam * lam
+            M, Q.reshape(9, 3), sag, compliance, omega, lam, lam2, a, beta, {}, omega**2, lam * lam,
+            np.ascontiguousarray(M.T), self.L0 + sag, lam2 - lam,
         )
         return self._modal_cache
 
@@ -560,33 +608,54 @@ class Rig:
         """Rest lengths (n, 6) along a monotone servo path: stroke, hysteresis, creep, cut transmission."""
         sc = self.cfg.sim.strut
         p = self.params
-        theta = (pos - self.neutral) * self._dir_rad
-        x = hsa.stroke(theta, self._rate, sc.stroke_end_ext_rad, sc.stroke_end_con_rad)
+        f = self._full(len(pos))
+        theta = pos - f.neutral
+        theta *= f.dir_rad
+        x = hsa.stroke(theta, f.rate, sc.stroke_end_ext_rad, sc.stroke_end_con_rad)
         if self._play_r is not None:
-            y = hsa.play(x, self._x_last, self._play_y, self._play_r)  # (n, 3, 6)
-            self._play_y = y[-1]
-            x_h = (1.0 - 3.0 * hsa.PLAY_W) * x + hsa.PLAY_W * (y[:, 0] + y[:, 1] + y[:, 2])
+            x_h, self._play_y = hsa.play_mix(x, self._x_last, self._play_y, f.play_r, hsa.PLAY_W)
         else:
             x_h = x
         self._x_last = x[-1]
         beta = p.creep_frac
         if beta > 0:
             # z_k = a z_{k-1} + (1 - a) h_k over the chunk: z = a^k (z0 + (1 - a) Σ_j a^-j h_j)
-            n = len(pos)
-            c = self._creep_cache.get(n)
-            if c is None:
-                pw = (self._creep_a ** np.arange(1, n + 1))[:, None]
-                c = self._creep_cache[n] = (pw, (1.0 - self._creep_a) / pw, beta * pw)
-            pw, ipw, bpw = c
-            s = self._creep_z + np.cumsum(x_h * ipw, axis=0)
-            self._creep_z = pw[-1] * s[-1]
-            ext = (1.0 - beta) * x_h + bpw * s
+            s = x_h * f.creep_ipw
+            np.add.accumulate(s, axis=0, out=s)  # np.cumsum, without its wrapper
+            s += self._creep_z
+            self._creep_z = f.creep_pw[-1] * s[-1]
+            s *= f.creep_bpw
+            ext = (1.0 - beta) * x_h
+            ext += s
         else:
             ext = x_h
         if self._cut_any:
             tx = np.where(ext > 0.0, sc.cut_extension_transmission, sc.cut_contraction_transmission)
             ext = np.where(self.cut_stiffness < 1.0, ext * tx, ext)
-        return self._rest0 + ext
+        ext += f.rest0
+        return ext
+
+    def _full(self, n: int) -> _Full:
+        """The chunk's per-strut constants spelled out to (n, 6): numpy is several times slower on a
+        broadcast operand than on a whole array of these sizes (same numbers)."""
+        f = self._full_cache.get(n)
+        if f is None:
+            def full(row):
+                return np.ascontiguousarray(np.broadcast_to(row, (n, 6)), dtype=float)
+
+            pw = (self._creep_a ** np.arange(1, n + 1))[:, None]
+            beta = self.params.creep_frac
+            f = self._full_cache[n] = _Full(
+                neutral=full(self.neutral),
+                dir_rad=full(self._dir_rad),
+                rate=full(self._rate),
+                rest0=full(self._rest0),
+                play_r=None if self._play_r is None else np.stack([full(r) for r in self._play_r]),
+                creep_pw=pw,
+                creep_ipw=full((1.0 - self._creep_a) / pw),
+                creep_bpw=full(beta * pw),
+            )
+        return f
 
     def _targets(self, rest: np.ndarray, md: _Modal) -> np.ndarray:
         """The plate's static target (n, 3) for rest lengths (n, 6)."""
@@ -598,11 +667,21 @@ class Rig:
                 + self._buckle_noise_m
                 + self._buckle_bias_m
             )
-        q1 = (eff - (self.L0 + md.sag)) @ md.M.T
-        n = len(q1)
-        qq = (q1[:, :, None] * q1[:, None, :]).reshape(n, 9)
-        t = q1 + qq @ md.Q
-        t[:, :2] *= (1.0 - sc.bend_stiffening_per_rad2 * (qq[:, 0] + qq[:, 4]))[:, None]  # roll² + pitch²
+        n = len(eff)
+        len0 = md.pw_cache.get(("len0", n))
+        if len0 is None:
+            len0 = md.pw_cache[("len0", n)] = np.ascontiguousarray(np.broadcast_to(md.len0, (n, 6)))
+        q1 = (eff - len0) @ md.MT
+        # q1 ⊗ q1 per substep, built as (3, 3, n): numpy is much faster along the long axis
+        q1t = np.ascontiguousarray(q1.T)
+        qq = q1t[:, None, :] * q1t[None, :, :]
+        t = qq.reshape(9, n).T @ md.Q
+        t += q1
+        f = qq[0, 0] + qq[1, 1]  # roll² + pitch²
+        f *= sc.bend_stiffening_per_rad2
+        np.subtract(1.0, f, out=f)
+        t[:, 0] *= f
+        t[:, 1] *= f
         pk = self.puck
         t[:, 0] += self.offset3[0] - self._puck_mg * pk.y * md.compliance[0]
         t[:, 1] += self.offset3[1] + self._puck_mg * pk.x * md.compliance[1]
@@ -611,12 +690,12 @@ class Rig:
     def _chunk(self, n: int) -> RigTrace:
         sc = self.cfg.sim.strut
         pos = self._servo_trajectory(n)
-        cut = self.cut_stiffness < 1.0
         key = (
             round(self.wear, 3),
             self.buckled.tobytes(),
             self.cut_stiffness.tobytes(),
-            (self._in_tension & cut).tobytes(),  # only a cut strut cares which way it is loaded
+            # only a cut strut cares which way it is loaded
+            (self._in_tension & (self.cut_stiffness < 1.0)).tobytes() if self._cut_any else None,
             self._torque.tobytes(),
         )
         if key != self._weights_key:
@@ -624,7 +703,7 @@ class Rig:
             self._weights_key = key
         weights = self._weights
         md = self._modal(weights)
-        buckled_any = self._buckled_any = bool(self.buckled.any())
+        buckled_any = self._buckled_any = self.buckled.tobytes() != _NONE_TRUE
         if buckled_any:
             # a buckled HSA's shape depends on how it buckled (a bias drawn at the snap) and wanders
             # with the load (an AR(1) jitter with a 0.2 s correlation time, whatever the chunk length)
@@ -638,34 +717,56 @@ class Rig:
         pw = md.pw_cache.get(n)
         if pw is None:
             pw = md.pw_cache[n] = md.a[None, :] ** np.arange(1, n + 1)[:, None]
-        m0 = (md.lam2 * self.q - self.qd) / (md.lam2 - md.lam)
-        m = pw * (m0 + md.beta * np.cumsum(target / pw, axis=0))
+            md.pw_cache[("beta", n)] = np.ascontiguousarray(np.broadcast_to(md.beta, (n, 3)))
+            md.pw_cache[("omega2", n)] = np.ascontiguousarray(np.broadcast_to(md.omega2, (n, 3)))
+            md.pw_cache[("lam_sq", n)] = np.ascontiguousarray(np.broadcast_to(md.lam_sq, (n, 3)))
+        # the modes' constants spelled out to (n, 3), as for the struts (``_full``)
+        beta_n, omega2_n = md.pw_cache[("beta", n)], md.pw_cache[("omega2", n)]
+        m0 = (md.lam2 * self.q - self.qd) / md.dlam
+        m = pw * (m0 + beta_n * np.add.accumulate(target / pw, axis=0))
         q = 2.0 * m.real
         # q'' = ω²(u − q) − 2ζω q' = ω² u + 2 Re(λ² m), since λ² = −2ζωλ − ω²
-        qdd = md.omega2 * target + 2.0 * (md.lam_sq * m).real
+        qdd = 2.0 * (md.pw_cache[("lam_sq", n)] * m).real
+        qdd += omega2_n * target
         roll, pitch = q[:, 0], q[:, 1]
-        yaw = self.params.yaw_per_tilt * np.hypot(roll, pitch)
+        yaw = np.hypot(roll, pitch)
+        yaw *= self.params.yaw_per_tilt
 
         # puck: gravity in the plate frame, R^T [0, 0, -g] with R = Rz Ry Rx, plus the plate's own
         # accelerations: its angular acceleration pushes the puck's raised centre of mass sideways,
         # and the surface's vertical acceleration under the puck (heave and rotation) loads it
-        cp = np.cos(pitch)
+        sin = np.sin(q[:, :2])
+        cos = np.cos(q[:, :2])
+        gcp = G_MPS2 * cos[:, 1]
         puck = self.puck
         hc = self._com_h
-        gx = G_MPS2 * np.sin(pitch) - qdd[:, 1] * hc
-        gy = -G_MPS2 * cp * np.sin(roll) + qdd[:, 0] * hc
-        gn = np.maximum(G_MPS2 * cp * np.cos(roll) + qdd[:, 2] + qdd[:, 0] * puck.y - qdd[:, 1] * puck.x, 0.0)
+        a_roll, a_pitch = qdd[:, 0], qdd[:, 1]
+        g = np.empty((4, n))  # the puck's drive: in-plane gravity x, y and the normal acceleration (twice)
+        gx, gy, gn = g[0], g[1], g[2]
+        np.multiply(G_MPS2, sin[:, 1], out=gx)
+        gx -= a_pitch * hc
+        np.multiply(a_roll, hc, out=gy)
+        gy -= gcp * sin[:, 0]
+        np.multiply(gcp, cos[:, 0], out=gn)
+        gn += qdd[:, 2]
+        gn += a_roll * puck.y
+        gn -= a_pitch * puck.x
+        np.maximum(gn, 0.0, out=gn)
         if puck.at_rest and float(np.max(gx * gx + gy * gy - (puck.p.mu_static * gn) ** 2)) <= 0.0:
             # static friction holds all chunk long: nothing moves
             xy = np.broadcast_to(np.array([puck.x, puck.y]), (n, 2))
         else:
+            g[3] = gn
             xs: list[float] = []
             ys: list[float] = []
-            puck.advance(gx, gy, gn, xs, ys)
-            xy = np.array((xs, ys)).T
+            puck.advance_stacked(g, xs, ys)
+            xy = np.empty((n, 2))
+            xy[:, 0] = xs
+            xy[:, 1] = ys
 
         # commit state
-        travel = float(np.abs(pos[-1] - self.pos_ticks).sum()) * RAD_PER_TICK  # monotone: |end − start|
+        # monotone: |end − start| (six floats: plain Python is cheaper than numpy, and sums in the same order)
+        travel = sum(abs(a - b) for a, b in zip(pos[-1].tolist(), self.pos_ticks.tolist(), strict=True)) * RAD_PER_TICK
         self.pos_ticks = pos[-1]
         rest_end = rest[-1]
         self._rest_len = rest_end
@@ -677,7 +778,9 @@ class Rig:
             if abs(self.wear - self._wear_coef) > 1e-4:  # ~1 µm of nominal length: not every chunk
                 self._update_rest_coef()
         was = self.buckled
-        if buckled_any or hsa.neighbour_extension(rest_end).max() > sc.buckle_extension_m:
+        # neighbour_extension(rest_end).max() > buckle_extension_m, in plain Python (conservatively: the
+        # exact latch decides)
+        if buckled_any or _max_neighbour_extension(rest_end.tolist()) > sc.buckle_extension_m - 1e-9:
             self.buckled = hsa.update_buckled(rest_end, was, sc)
         if self.buckled is not was and (self.buckled != was).any():
             snapped = self.buckled & ~was
@@ -689,19 +792,17 @@ class Rig:
             )
             self._bow = np.where(self.buckled, np.sign(self._buckle_bias_m), 0.0)
             self._bow_ref_m = np.where(snapped, self._actual_lengths(), self._bow_ref_m)
-        if self.buckled.any():
+        if self.buckled.tobytes() != _NONE_TRUE:
             self._buckle_step(n * self.h, rest_end, weights)
         # loads (servo currents, heating) are computed when asked for, when a cut strut needs to
         # know which way it is loaded, and about once a sim second for the thermal model
         self._load_args = (rest_end, weights)
         self._loads_fresh = False
         self._thermal_dt_s += n * self.h
-        if self._thermal_dt_s >= 1.0 or cut.any():
+        if self._thermal_dt_s >= 1.0 or self._cut_any:
             self._update_loads()
-        rpy = np.empty((n, 3))
-        rpy[:, :2] = q[:, :2]
-        rpy[:, 2] = yaw
-        return RigTrace(t0 + self._times(n), xy, rpy)
+        q[:, 2] = yaw  # the trace's roll, pitch, yaw (the heave is in self.q)
+        return RigTrace(t0 + self._times(n), xy, q)
 
     def _buckle_step(self, dt_s: float, rest_end: np.ndarray, weights: np.ndarray) -> None:
         """Buckled struts snap between their two bowed shapes: with the way the plate moves them (pressed
