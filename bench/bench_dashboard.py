@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import socket
 import subprocess
 import sys
@@ -54,18 +55,28 @@ def cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / TICK
 
 
-def session_cpu_s(sid: int) -> float:
-    """CPU seconds of every live process in session ``sid`` (a browser and its helpers)."""
-    total = 0.0
+def browser_cpu_s(sid: int) -> dict[str, float]:
+    """CPU seconds of the browser's processes in session ``sid``, by Chromium's process type."""
+    out: dict[str, float] = {}
     for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                f = (p / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
+        if not p.name.isdigit():
+            continue
+        try:
+            f = (p / "stat").read_text().rsplit(")", 1)[1].split()
+            if int(f[3]) != sid:
                 continue
-            if int(f[3]) == sid:
-                total += (int(f[11]) + int(f[12])) / TICK
-    return total
+            cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        m = re.search(r"--type=(\S+)", cmd)  # Chromium rewrites its children's command lines: no NULs to split on
+        kind = m.group(1) if m else "browser"
+        kind = "gpu" if kind == "gpu-process" else kind
+        out[kind] = out.get(kind, 0.0) + (int(f[11]) + int(f[12])) / TICK
+    return out
+
+
+# the page's main thread (Performance.getMetrics, cumulative seconds): where the renderer's time goes
+PAGE_METRICS = ("TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration")
 
 
 def cpu_model() -> str:
@@ -131,20 +142,35 @@ def main() -> int:
             browser = Browser()
             page = browser.open("about:blank")
 
+            page.call("Performance.enable")
+
+            def metrics() -> dict[str, float]:
+                got = {m["name"]: m["value"] for m in page.call("Performance.getMetrics")["metrics"]}
+                return {k: got.get(k, 0.0) for k in PAGE_METRICS}
+
+            def services_cpu() -> dict[str, float]:
+                return {n: cpu_s(p.pid) for n, p in procs.items()}
+
+            def page_count(expr: str) -> float:
+                return page.eval(f"window.dash ? ({expr} || 0) : 0")
+
             def phase(viewing: bool) -> dict:
                 if viewing:
                     page.call("Page.navigate", {"url": f"http://127.0.0.1:{dport}/"})
                     page.wait("window.dash && dash.frames > 5", 30, "the page's first frames")
-                s0, d0 = stats.latest(), cpu_s(procs["dashboard"].pid)
-                b0 = session_cpu_s(browser.proc.pid)
-                f0 = page.eval("window.dash ? dash.frames : 0")
+                s0, c0, m0 = stats.latest(), services_cpu(), metrics()
+                b0 = browser_cpu_s(browser.proc.pid)
+                f0, w0 = page_count("dash.frames"), page_count("dash.bytes")
                 t0 = time.monotonic()
                 time.sleep(a.seconds)
                 dt = time.monotonic() - t0
-                s1, d1 = stats.latest(), cpu_s(procs["dashboard"].pid)
-                out = {"seconds": dt, "dashboard_cpu_s": d1 - d0,
-                       "browser_cpu_s": session_cpu_s(browser.proc.pid) - b0,
-                       "frames": (page.eval("window.dash ? dash.frames : 0") - f0) if viewing else 0,
+                s1, c1, m1 = stats.latest(), services_cpu(), metrics()
+                b1 = browser_cpu_s(browser.proc.pid)
+                out = {"seconds": dt, "cpu_s": {n: c1[n] - c0[n] for n in c1},
+                       "browser_cpu_s": {k: v - b0.get(k, 0.0) for k, v in b1.items()},
+                       "page_s": {k: m1[k] - m0[k] for k in PAGE_METRICS} if viewing else {},
+                       "frames": (page_count("dash.frames") - f0) if viewing else 0,
+                       "ws_bytes": (page_count("dash.bytes") - w0) if viewing else 0,
                        "steps": s1.step - s0.step, "misses": s1.deadline_misses - s0.deadline_misses,
                        "plan_ms_p99": s1.plan_ms_p99}
                 if viewing:
@@ -161,11 +187,22 @@ def main() -> int:
         def total(ph: list[dict]) -> dict:
             t = sum(p["seconds"] for p in ph)
             steps = sum(p["steps"] for p in ph)
+
+            def pct(key: str) -> dict[str, float]:
+                names = sorted({n for p in ph for n in p[key]})
+                return {n: round(100 * sum(p[key].get(n, 0.0) for p in ph) / t, 1) for n in names}
+
+            svc = pct("cpu_s")
+            br = pct("browser_cpu_s")
             return {
                 "seconds": round(t, 1),
-                "dashboard_cpu_pct": round(100 * sum(p["dashboard_cpu_s"] for p in ph) / t, 1),
-                "browser_cpu_pct": round(100 * sum(p["browser_cpu_s"] for p in ph) / t, 1),
+                "dashboard_cpu_pct": svc.get("dashboard", 0.0),
+                "browser_cpu_pct": round(sum(br.values()), 1),
+                "browser_cpu_pct_by_process": br,
+                "services_cpu_pct": svc,
+                "page_main_thread_pct": pct("page_s"),
                 "page_fps": round(sum(p["frames"] for p in ph) / t, 1),
+                "page_kb_per_s": round(sum(p["ws_bytes"] for p in ph) / t / 1e3, 1),
                 "steps": steps,
                 "deadline_misses_per_1000_steps": round(1000 * sum(p["misses"] for p in ph) / max(steps, 1), 1),
                 "plan_ms_p99_per_phase": [round(p["plan_ms_p99"], 1) for p in ph],

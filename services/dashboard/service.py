@@ -1,14 +1,17 @@
 """The dashboard service: the run live in a browser page, and its controls (`softstewart dashboard`).
 
 Bus side: typed subscribers feed a ``Board`` (services/dashboard/hub.py) on zenoh's
-threads; camera frames are only kept (raw payload, newest one) while a page is open.
-A helper thread polls liveliness and the topic rates once a second.
+threads. The camera topic is subscribed to only while a page is open (the sim's
+frames are ~55 MB/s that the router would otherwise copy to this process for
+nothing), and a frame's payload is kept as zenoh delivered it, uncopied, until one
+is picked for a page. A helper thread polls liveliness and the topic rates once a second.
 
 Web side (aiohttp, one process, no CDN: the page is static/index.html with
 hand-written canvas drawing): ``/`` serves the page, ``/ws`` is one websocket per
-page that receives, ``fps`` times a second, a JSON snapshot and the newest frame as
-a JPEG (each frame is encoded once for all pages, off the event loop), and sends
-run controls. Controls go to the supervisor's queryable with the CLI's checks
+page that receives the newest frame as a JPEG at the rate the page asks for (at
+most ``fps``; each frame is scaled down and encoded once for all pages, off the
+event loop, and only when a page is due one) and a JSON snapshot at most
+``SNAPSHOT_HZ``, and sends run controls. Controls go to the supervisor's queryable with the CLI's checks
 (services/supervisor/controls.py), so the page can do nothing the CLI cannot.
 It binds to 127.0.0.1 unless told otherwise; with ``token`` set, the page and the
 websocket need ``?token=...``.
@@ -36,6 +39,8 @@ log = logging.getLogger("softstewart.dashboard")
 STATIC = Path(__file__).parent / "static"
 DETECTIONS_KEPT = 90  # recent detections, to pair with the frame they came from (1.5 s at 60 Hz)
 FRAMES_KEPT = 8  # recent raw frames: the page gets the newest one perception has reported on
+FRAME_POLL_S = 0.01  # a page due a frame looks for a new one this often (the sim renders one per 17 ms)
+SNAPSHOT_HZ = 10.0  # the plate view's redraws; the plot and panels need far fewer
 FED_TOPICS = ("state", "setpoint", "schedule", "telemetry", "learner_stats", "run_event", "alert", "command",
               "clock")
 
@@ -58,13 +63,15 @@ class Dashboard:
         self._dets: deque[s.Detections] = deque(maxlen=DETECTIONS_KEPT)
         self._det_t = -1e9  # when the last detections came
         self.subs.append(Subscriber(session, "detections", self.rig, on_msg=self._on_detections))
-        self.viewers = 0  # open pages; frames are kept only while there is one
+        self.viewers = 0  # open pages; the camera topic is subscribed to only while there is one
         self._frame_lock = threading.Lock()
-        self._frames: deque[tuple[int, bytes]] = deque(maxlen=FRAMES_KEPT)  # (frame number, payload)
+        self._frames: deque[tuple[int, object]] = deque(maxlen=FRAMES_KEPT)  # (frame number, zenoh payload)
         self._frame_n = 0
         self.frames_in = 0
+        self.frames_encoded = 0
         self._frame_dec = msgspec.msgpack.Decoder(s.Frame)
-        self._frame_sub = session.declare_subscriber(topic("frame").key(self.rig), self._on_frame)
+        self._frame_sub = None
+        self._encode_lock = threading.Lock()
         self._jpeg: tuple[int, bytes] | None = None  # (frame number, header + JPEG)
         self.health: dict = {}
         self._stop = threading.Event()
@@ -79,13 +86,31 @@ class Dashboard:
             self._det_t = time.monotonic()
 
     def _on_frame(self, sample) -> None:
-        if self.viewers <= 0:
-            return
-        raw = sample.payload.to_bytes()
         with self._frame_lock:
             self._frame_n += 1
-            self._frames.append((self._frame_n, raw))
+            self._frames.append((self._frame_n, sample.payload))
             self.frames_in += 1
+
+    # -- pages come and go (the event loop) ----------------------------------------------------
+    def attach(self) -> None:
+        """A page opened: the first one subscribes to the camera."""
+        self.viewers += 1
+        if self._frame_sub is None:
+            self._frame_sub = self.session.declare_subscriber(topic("frame").key(self.rig), self._on_frame)
+            log.info("a page is open: receiving camera frames")
+
+    def detach(self) -> None:
+        """A page closed: the last one unsubscribes, and the kept frames go."""
+        self.viewers -= 1
+        if self.viewers <= 0 and self._frame_sub is not None:
+            sub, self._frame_sub = self._frame_sub, None
+            try:
+                sub.undeclare()
+            except Exception as e:  # the session is closing
+                log.debug("undeclaring the frame subscriber: %s", e)
+            with self._frame_lock:
+                self._frames.clear()
+            log.info("no page is open: camera frames no longer received")
 
     # -- the health thread ---------------------------------------------------------------------
     def _health_loop(self) -> None:
@@ -133,11 +158,11 @@ class Dashboard:
             dets = {d.capture_stamp_ns: d for d in self._dets}
             reporting = time.monotonic() - self._det_t < 0.5
         newest = None
-        for n, raw in reversed(kept):
+        for n, payload in reversed(kept):
             if self._jpeg is not None and n <= self._jpeg[0]:
                 break  # nothing newer than what was sent has a report
             try:
-                f = self._frame_dec.decode(raw)
+                f = self._frame_dec.decode(payload.to_bytes())
             except (msgspec.DecodeError, ValueError):
                 continue
             if f.capture_stamp_ns in dets:
@@ -150,9 +175,15 @@ class Dashboard:
 
     def encoded_frame(self) -> tuple[int, bytes] | None:
         """The frame to show as (number, message): 4-byte header length, JSON header, JPEG (encoded once)."""
+        with self._encode_lock:  # two pages due at once: the second gets the first one's encoding
+            return self._encode_newest()
+
+    def _encode_newest(self) -> tuple[int, bytes] | None:
         import cv2
         import numpy as np
 
+        if self._jpeg is not None and self._jpeg[0] == self.frame_number():
+            return self._jpeg
         picked = self._pick_frame()
         if picked is None:
             return self._jpeg
@@ -171,6 +202,7 @@ class Dashboard:
         head = json.dumps({"stamp": f.capture_stamp_ns, "src_w": f.width, "src_h": f.height,
                            "w": img.shape[1], "h": img.shape[0], "det": det}).encode()
         self._jpeg = (n, struct.pack(">I", len(head)) + head + jpg.tobytes())
+        self.frames_encoded += 1
         return self._jpeg
 
     def control(self, msg: dict) -> dict:
@@ -200,17 +232,19 @@ class Dashboard:
         self._health_thread.join(timeout=3.0)
         for sub in self.subs:
             sub.close()
-        try:
-            self._frame_sub.undeclare()
-        except Exception:
-            pass
+        if self._frame_sub is not None:
+            try:
+                self._frame_sub.undeclare()
+            except Exception:
+                pass
+            self._frame_sub = None
 
 
 def make_app(dash: Dashboard, fps: float = 15.0, token: str = ""):
     """The aiohttp application: the page, its static files and the websocket."""
     from aiohttp import WSMsgType, web
 
-    period = 1.0 / fps
+    min_period = 1.0 / fps
 
     def allowed(request) -> bool:
         return not token or request.query.get("token") == token
@@ -226,25 +260,32 @@ def make_app(dash: Dashboard, fps: float = 15.0, token: str = ""):
         ws = web.WebSocketResponse(heartbeat=30.0, max_msg_size=1 << 16)
         await ws.prepare(request)
         loop = asyncio.get_running_loop()
-        dash.viewers += 1
+        dash.attach()
         cursor = {"since": 0, "epoch": -1, "marks": -1}
+        rate = {"period": min_period}  # the page says how many frames a second it wants (``rate``)
 
         async def sender():
             await ws.send_str(json.dumps(dash.hello()))
             sent_frame = seen_frame = -1
+            next_frame = next_snap = 0.0
             while not ws.closed:
-                t0 = loop.time()
-                snap = dash.snapshot(cursor["since"], cursor["epoch"], cursor["marks"])
-                cursor["since"], cursor["epoch"] = snap["series_next"], snap["epoch"]
-                cursor["marks"] = snap["marks_total"]
-                if dash.frame_number() != seen_frame:
+                now = loop.time()
+                if now >= next_frame and dash.frame_number() != seen_frame:
                     seen_frame = dash.frame_number()
                     fr = await loop.run_in_executor(None, dash.encoded_frame)
                     if fr is not None and fr[0] != sent_frame:
                         sent_frame = fr[0]
+                        next_frame = now + rate["period"]
                         await ws.send_bytes(fr[1])
-                await ws.send_str(json.dumps(snap))
-                await asyncio.sleep(max(0.0, period - (loop.time() - t0)))
+                if now >= next_snap:
+                    next_snap = now + 1.0 / SNAPSHOT_HZ
+                    snap = dash.snapshot(cursor["since"], cursor["epoch"], cursor["marks"])
+                    cursor["since"], cursor["epoch"] = snap["series_next"], snap["epoch"]
+                    cursor["marks"] = snap["marks_total"]
+                    await ws.send_str(json.dumps(snap))
+                # wake when the next frame or snapshot is due; while a frame is due, look again in 10 ms
+                wake = max(min(next_frame, next_snap), now + FRAME_POLL_S)
+                await asyncio.sleep(max(0.0, wake - loop.time()))
 
         task = asyncio.ensure_future(sender())
         try:
@@ -256,13 +297,21 @@ def make_app(dash: Dashboard, fps: float = 15.0, token: str = ""):
                 except json.JSONDecodeError:
                     await ws.send_str(json.dumps({"type": "reply", "ok": False, "error": "not JSON"}))
                     continue
+                if isinstance(req, dict) and req.get("type") == "rate":
+                    try:
+                        asked = float(req.get("fps"))
+                    except (TypeError, ValueError):
+                        asked = 0.0
+                    if asked > 0:  # at most the server's --fps
+                        rate["period"] = max(min_period, 1.0 / asked)
+                    continue
                 if not isinstance(req, dict) or req.get("type") != "control":
                     continue
                 rep = await loop.run_in_executor(None, dash.control, req)
                 await ws.send_str(json.dumps({"type": "reply", "op": req.get("op"), **rep}))
         finally:
             task.cancel()
-            dash.viewers -= 1
+            dash.detach()
             try:
                 await task
             except (asyncio.CancelledError, ConnectionResetError, RuntimeError):

@@ -1,12 +1,23 @@
 // softstewart dashboard: one websocket, canvases drawn by hand (no library, works offline).
+//
+// Kept light for a browser on the rig's own cores: messages only store what came, and one
+// requestAnimationFrame loop draws what changed: the camera when a new frame is decoded, the plate
+// when a new snapshot came (at most SNAP_HZ), the error plot and the text panels at most SLOW_HZ and only
+// when their content changed (text is written only when it differs, so no needless layout).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-// the page's state, also read by the tests (frames and snapshots drawn so far)
+const params = new URLSearchParams(location.search);
+// the camera rate the page asks for (the server caps it at its --fps); 10 fps is the least the page promises
+const ASK_FPS = Math.max(1, Number(params.get("fps")) || 12);
+const SNAP_HZ = 10; // plate redraws
+const SLOW_HZ = 2; // plot and text panels
+// the page's state, also read by the tests and the benchmark (frames and snapshots drawn, bytes received)
 const D = (window.dash = {
-  frames: 0, snapshots: 0, series: [], marks: [], epoch: -1, next: 0,
+  frames: 0, decoded: 0, snapshots: 0, series: [], marks: [], epoch: -1, next: 0, bytes: 0, draws: { plot: 0, plate: 0 },
   hello: null, snap: null, frame: null, img: null, replies: [], ws: null,
 });
+const dirty = { camera: true, plate: false, plot: false, text: false };
 const MARK_COLOURS = {
   fault: "#c62828", eval_start: "#6a1b9a", eval_end: "#6a1b9a", pause: "#757575", resume: "#757575",
   start: "#000", stop: "#000", train_end: "#2e7d32", service_lost: "#ef6c00", service_back: "#ef6c00",
@@ -16,17 +27,24 @@ function connect() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   const ws = new WebSocket(`${proto}//${location.host}/ws${location.search}`);
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { $("conn").textContent = "connected"; };
-  ws.onclose = () => { $("conn").textContent = "disconnected, retrying…"; setTimeout(connect, 1000); };
+  ws.onopen = () => {
+    setText("conn", "connected");
+    ws.send(JSON.stringify({ type: "rate", fps: ASK_FPS }));
+  };
+  ws.onclose = () => { setText("conn", "disconnected, retrying…"); setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
-    if (typeof ev.data === "string") onJson(JSON.parse(ev.data));
-    else onFrame(ev.data);
+    if (typeof ev.data === "string") { D.bytes += ev.data.length; onJson(JSON.parse(ev.data)); }
+    else { D.bytes += ev.data.byteLength; onFrame(ev.data); }
   };
   D.ws = ws;
 }
 
-// binary message: 4-byte header length (big-endian), JSON header, JPEG
+// binary message: 4-byte header length (big-endian), JSON header, JPEG. One decode at a time: a frame that
+// comes while the previous one is still decoding replaces the waiting one (never a backlog)
+let decoding = false, waiting = null;
 function onFrame(buf) {
+  if (decoding) { waiting = buf; return; }
+  decoding = true;
   const n = new DataView(buf).getUint32(0);
   const head = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
   const blob = new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" });
@@ -34,15 +52,19 @@ function onFrame(buf) {
     if (D.img) D.img.close();
     D.img = bmp;
     D.frame = head;
-    D.frames++;
-    drawCamera();
+    D.decoded++;
+    dirty.camera = true;
+    kick();
+  }).catch(() => {}).finally(() => {
+    decoding = false;
+    if (waiting) { const w = waiting; waiting = null; onFrame(w); }
   });
 }
 
 function onJson(m) {
   if (m.type === "hello") {
     D.hello = m;
-    $("rig").textContent = `rig ${m.rig}`;
+    setText("rig", `rig ${m.rig}`);
     fill($("algo"), m.algos);
     fill($("fault-kind"), m.faults);
     return;
@@ -53,13 +75,43 @@ function onJson(m) {
   if (m.epoch !== D.epoch || m.series_from < D.next) D.series = [];
   D.epoch = m.epoch;
   D.next = m.series_next;
-  for (const p of m.series) D.series.push(p);
+  if (m.series.length) { for (const p of m.series) D.series.push(p); dirty.plot = true; }
   if (D.series.length > 50000) D.series.splice(0, D.series.length - 25000);
-  if (m.marks) D.marks = m.marks;
+  if (m.marks) { D.marks = m.marks; dirty.plot = true; }
   D.snap = m;
   D.snapshots++;
-  drawRun(); drawPlate(); drawPlot(); drawHealth();
-  if (!D.img) drawCamera();
+  dirty.plate = dirty.text = true;
+  if (!D.img) dirty.camera = true;
+  kick();
+}
+
+// ---- the one drawing loop: a requestAnimationFrame callback asked for only when something is to draw
+// (an idle page asks for no frames at all), throttled draws come back by a timer when they are due
+const last = { plate: 0, slow: 0 };
+let frameAsked = false, timer = null;
+function kick() {
+  if (!frameAsked) { frameAsked = true; requestAnimationFrame(frame); }
+}
+function frame(now) {
+  frameAsked = false;
+  if (dirty.camera) { dirty.camera = false; drawCamera(); }
+  if (dirty.plate && now - last.plate >= 1000 / SNAP_HZ) { dirty.plate = false; last.plate = now; drawPlate(); }
+  if ((dirty.plot || dirty.text) && now - last.slow >= 1000 / SLOW_HZ) {
+    last.slow = now;
+    if (dirty.plot) { dirty.plot = false; drawPlot(); }
+    if (dirty.text) { dirty.text = false; drawRun(); drawHealth(); }
+  }
+  if ((dirty.plate || dirty.plot || dirty.text) && timer === null) {
+    const due = Math.min(dirty.plate ? last.plate + 1000 / SNAP_HZ : Infinity,
+      dirty.plot || dirty.text ? last.slow + 1000 / SLOW_HZ : Infinity);
+    timer = setTimeout(() => { timer = null; kick(); }, Math.max(0, due - now));
+  }
+}
+
+// write text only when it changed: an unchanged panel costs no style or layout work
+function setText(id, text) {
+  const el = typeof id === "string" ? $(id) : id;
+  if (el.textContent !== text) el.textContent = text;
 }
 
 function fill(sel, items) {
@@ -99,8 +151,10 @@ function project(H, x, y) {
   return [(H[0] * x + H[1] * y + H[2]) / w, (H[3] * x + H[4] * y + H[5]) / w];
 }
 
+// the camera canvas is opaque (nothing shows through it: the compositor need not blend it)
+const CAMERA_CTX = $("camera").getContext("2d", { alpha: false });
 function drawCamera() {
-  const c = $("camera"), g = c.getContext("2d");
+  const c = $("camera"), g = CAMERA_CTX;
   if (!D.img) {
     g.fillStyle = "#111"; g.fillRect(0, 0, c.width, c.height);
     g.fillStyle = "#aaa"; g.fillText("no camera frames yet", 20, 30);
@@ -108,9 +162,10 @@ function drawCamera() {
   }
   if (c.width !== D.img.width || c.height !== D.img.height) { c.width = D.img.width; c.height = D.img.height; }
   g.drawImage(D.img, 0, 0);
+  D.frames++;
   const f = D.frame, det = f.det, s = D.snap;
   const k = f.w / f.src_w;
-  $("cam-info").textContent = `${f.src_w}×${f.src_h}, ${D.frames} frames`;
+  setText("cam-info", `${f.src_w}×${f.src_h}`);
   if (!det) return;
   g.lineWidth = 2;
   const valid = s && s.state && s.state.plate_valid;
@@ -158,6 +213,7 @@ function cross(g, u, v, r, colour) {
 
 function drawPlate() {
   const c = $("plate"), g = c.getContext("2d"), s = D.snap, h = D.hello;
+  D.draws.plate++;
   g.clearRect(0, 0, c.width, c.height);
   if (!h) return;
   const R = h.plate_side_m, cx = c.width / 2, cy = c.height / 2, sc = (0.45 * c.width) / R;
@@ -189,13 +245,14 @@ function drawPlate() {
     const clamp = (x) => Math.max(-1, Math.min(1, x / lim));
     g.fillStyle = st.plate_valid ? "#37474f" : "#c62828";
     g.beginPath(); g.arc(bx + br * clamp(pitch), by + br * clamp(roll), 4, 0, 2 * Math.PI); g.fill();
-    $("plate-info").textContent = `roll ${fmt(deg(roll))}°  pitch ${fmt(deg(pitch))}°` +
-      (st.puck_valid ? "" : "  (puck not seen)") + (st.plate_valid ? "" : "  (plate not seen)");
+    setText("plate-info", `roll ${fmt(deg(roll))}°  pitch ${fmt(deg(pitch))}°` +
+      (st.puck_valid ? "" : "  (puck not seen)") + (st.plate_valid ? "" : "  (plate not seen)"));
   }
 }
 
 function drawPlot() {
   const c = $("plot"), g = c.getContext("2d"), pts = D.series;
+  D.draws.plot++;
   g.clearRect(0, 0, c.width, c.height);
   const L = 48, Rm = 52, T = 10, B = 24, W = c.width - L - Rm, Hh = c.height - T - B;
   g.strokeStyle = "#bbb"; g.strokeRect(L, T, W, Hh);
@@ -239,9 +296,12 @@ function drawPlot() {
 
 function drawRun() {
   const s = D.snap, sch = s.schedule;
-  $("run").textContent = sch && sch.run_id
+  setText("run", sch && sch.run_id
     ? `run ${sch.run_id}: ${sch.phase} at step ${sch.step}, α ${fmt(sch.alpha, 3)}, curriculum ${fmt(100 * sch.curriculum_radius_m, 1)} cm`
-    : "no run";
+    : "no run");
+  const key = JSON.stringify(s.alerts);
+  if (key === drawRun.alerts) return;
+  drawRun.alerts = key;
   const al = $("alerts");
   al.innerHTML = "";
   for (const a of s.alerts.slice().reverse()) {
@@ -249,26 +309,41 @@ function drawRun() {
   }
 }
 
+// the services table: rows made once per set of names, then only changed cells written
+const rows = {};
 function drawHealth() {
   const s = D.snap, t = $("health");
-  t.innerHTML = "";
+  const names = Object.keys(s.health || {});
+  if (names.join() !== Object.keys(rows).join()) {
+    t.innerHTML = "";
+    for (const k of Object.keys(rows)) delete rows[k];
+    for (const name of names) {
+      const tr = document.createElement("tr");
+      for (let i = 0; i < 4; i++) tr.appendChild(document.createElement("td"));
+      tr.cells[0].textContent = name;
+      t.appendChild(tr);
+      rows[name] = tr;
+    }
+  }
   for (const [name, h] of Object.entries(s.health || {})) {
-    const tr = document.createElement("tr");
-    tr.innerHTML = `<td>${name}</td><td class="${h.alive ? "up" : "down"}">${h.alive ? "alive" : "DOWN"}</td>` +
-      `<td>${h.topic ? fmt(h.rate_hz, 1) + " Hz" : ""}</td><td>${h.topic || ""}</td>`;
-    t.appendChild(tr);
+    const c = rows[name].cells;
+    setText(c[1], h.alive ? "alive" : "DOWN");
+    const cls = h.alive ? "up" : "down";
+    if (c[1].className !== cls) c[1].className = cls;
+    setText(c[2], h.topic ? fmt(h.rate_hz, 1) + " Hz" : "");
+    setText(c[3], h.topic || "");
   }
   const l = s.learner;
-  $("learner").textContent = l
+  setText("learner", l
     ? `mode ${l.mode}  step ${l.step}  updates ${l.updates}\nplan p50 ${fmt(l.plan_ms_p50, 1)} ms  p99 ${fmt(l.plan_ms_p99, 1)} ms\n` +
       `deadline misses ${l.deadline_misses}  reward ${fmt(l.reward, 3)}`
-    : "no learner stats";
+    : "no learner stats");
   const a = s.telemetry;
-  $("actuation").textContent = a
+  setText("actuation", a
     ? `torque ${a.torque_on ? "on" : "OFF"}  ${a.holding_level ? "HOLDING LEVEL" : "tracking"}\n` +
       `temperature °C ${a.temperature_c.join(" ")}\nhw error ${a.hw_error.join(" ")}`
-    : "no telemetry";
+    : "no telemetry");
 }
 
 connect();
-drawCamera();
+kick();
