@@ -1,13 +1,16 @@
 """What an MCAP recording of camera frames costs, as one JSON object: write and read time per frame, bytes per frame.
 
 Renders ``--frames`` 1280x720 frames as the sim does (plate tilting, puck rolling)
-and, for each frame format (raw: foxglove.RawImage; png: foxglove.CompressedImage),
+and, for each frame format (raw: foxglove.RawImage; png and jpeg: foxglove.CompressedImage),
 converts and writes them into an in-memory MCAP the way ``softstewart record`` does
 (zstd chunks at the recorder's level), then reads them back the way ``softstewart replay`` does. Each time is
 also given as a ratio to this machine's roofline for the same bytes in the same run:
 one memcpy of a frame (``copy_ms``), the least any recorder must spend on it.
 The sim makes 60 frames a second, so a format keeps up on one core while
 ``write_ms`` stays under ~16 ms; it leaves the control loop its share while far below.
+``mb_per_min`` is what a recording's frames take at 60 Hz (every frame) and at
+``--frame-hz`` (`just up record=1` keeps 10 a second); jpeg, being lossy, also gives
+its largest and mean pixel error.
 
     .venv/bin/python bench/bench_recorder.py [--frames 120]
 """
@@ -37,6 +40,7 @@ def cpu_model() -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--frame-hz", type=float, default=10.0, help="the thinned rate mb_per_min is also given at")
     a = p.parse_args(argv)
 
     import cv2
@@ -87,12 +91,22 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         back = [mcapio.decode("frame", m.data) for _, _, m in make_reader(f).iter_messages()]
         read_ms = (time.perf_counter() - t0) / a.frames * 1e3
-        assert [b.data for b in back] == [fr.data for fr in frames], f"{fmt} is not lossless"
-        out["formats"][fmt] = {
+        per_frame = size / a.frames
+        row = {}
+        if fmt == "jpeg":
+            err = [np.abs(np.frombuffer(b.data, np.uint8).astype(np.int16) - np.frombuffer(fr.data, np.uint8))
+                   for b, fr in zip(back, frames, strict=True)]
+            row = {"quality": mcapio.JPEG_QUALITY, "max_pixel_error": int(max(e.max() for e in err)),
+                   "mean_pixel_error": round(float(np.mean([e.mean() for e in err])), 2)}
+        else:
+            assert [b.data for b in back] == [fr.data for fr in frames], f"{fmt} is not lossless"
+        out["formats"][fmt] = {**row,
             "write_ms": round(write_ms, 2), "read_ms": round(read_ms, 2),
             "write_x_copy": round(write_ms / copy_ms, 1), "read_x_copy": round(read_ms / copy_ms, 1),
             "bytes_per_frame": size // a.frames, "ratio_to_raw": round(size / a.frames / nbytes, 3),
             "cores_at_60_fps": round(60 * write_ms / 1e3, 2),
+            "mb_per_min": {"60_hz": round(per_frame * 60 * 60 / 1e6, 1),
+                           f"{a.frame_hz:g}_hz": round(per_frame * a.frame_hz * 60 / 1e6, 1)},
         }
     print(json.dumps(out))
     return 0

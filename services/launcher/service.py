@@ -2,6 +2,7 @@
 
     python -m services.launcher [hw=1 port=/dev/ttyUSB0 camera=opencv:0] [algo=mppi] [preset=center] [samples=0] [run=1]
                                 [config=lab.toml] [zenoh=LAB_PROFILE_DIR] [dashboard=8765] [record=1]
+                                [record_frames=jpeg] [record_frame_hz=10] [side_nice=10]
     python -m services.launcher down
 
 Simulated rig (default): router, sim serve (servos on a pseudo-terminal),
@@ -9,7 +10,10 @@ perception (sim frames), actuation (on the sim's servo link), learner,
 supervisor, and the dashboard (a page on ``dashboard=PORT``, 0: none, bound to
 ``dashboard_host``); then a default run is started (``run=0`` skips it), and
 with ``record=1`` an MCAP recording of its topics is kept in the run's
-directory (``recording.mcap``) until it stops. Lab rig
+directory (``recording.mcap``) until it stops, camera frames thinned to
+``record_frame_hz`` and compressed as ``record_frames``. The services outside
+the control loop (dashboard, recorder) run at niceness ``side_nice``: on two
+cores they take only what the control chain leaves. Lab rig
 (``hw=1``): the same services without the sim, actuation on ``port``,
 perception on ``camera``, and the supervisor asks the operator for puck
 releases.
@@ -37,6 +41,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -70,7 +75,15 @@ DEFAULTS = {
     "dashboard": "8765",
     "dashboard_host": "127.0.0.1",
     "record": "0",
+    # record=1's camera frames: an hour of them at 10 Hz in JPEG is a few GB; raw at 60 Hz would be ~190 GB
+    "record_frames": "jpeg",
+    "record_frame_hz": "10",
+    # niceness of the services outside the control loop (dashboard, recorder): on a machine with few cores
+    # they get the CPU the control chain leaves, so a page or a recording does not cost it deadlines; 0: as the rest
+    "side_nice": "10",
 }
+
+SIDE_SERVICES = ("dashboard", "recorder")  # not in the control loop: started at ``side_nice``
 
 
 HEALTHY_S = 120.0  # a service that ran this long since its last restart gets its whole restart budget back
@@ -118,6 +131,15 @@ def parse_args(argv: list[str]) -> tuple[str, dict[str, str]]:
             raise ValueError
     except ValueError:
         raise UpError("max_restarts must be an integer >= 0") from None
+    if opts["record_frames"] not in ("raw", "png", "jpeg"):
+        raise UpError(f"record_frames must be raw, png or jpeg, got {opts['record_frames']!r}")
+    try:
+        if float(opts["record_frame_hz"]) < 0:
+            raise ValueError
+    except ValueError:
+        raise UpError(f"record_frame_hz must be a rate >= 0 (0: every frame), got {opts['record_frame_hz']!r}") from None
+    if not opts["side_nice"].isdigit() or int(opts["side_nice"]) > 19:
+        raise UpError(f"side_nice must be a niceness in 0..19, got {opts['side_nice']!r}")
     if not opts["dashboard"].isdigit() or int(opts["dashboard"]) > 65535:
         raise UpError(f"dashboard must be a port number (0: no dashboard), got {opts['dashboard']!r}")
     if opts["samples"] == "" and "preset" not in given:
@@ -147,13 +169,20 @@ class Service:
     restarts: int = 0
     next_restart_at: float = 0.0
     history: list[float] = field(default_factory=list)
+    nice: int = 0  # niceness to start it at (the `nice` command execs it: its pid is the service's)
+
+    def command(self, extra: list[str] | None = None) -> list[str]:
+        cmd = [sys.executable, "-m", "services.cli", *self.args, *(extra or [])]
+        if self.nice > 0 and shutil.which("nice"):
+            cmd = ["nice", "-n", str(self.nice), *cmd]
+        return cmd
 
     def start(self, logs: Path, extra: list[str] | None = None) -> None:
         self.log = logs / f"{self.name}.log"
         f = open(self.log, "ab")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *self.args, *(extra or [])],
+            self.command(extra),
             cwd=REPO, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
             start_new_session=True,  # Ctrl-C reaches up.py only; it stops the children in order
         )
@@ -215,6 +244,9 @@ def plan_services(o: dict[str, str], link: Path) -> list[Service]:
     if int(o["dashboard"]):
         out.append(Service("dashboard", ["dashboard", "--port", o["dashboard"], "--host", o["dashboard_host"],
                                          "--preset", o["preset"], *c, *rig]))
+    for svc in out:
+        if svc.name in SIDE_SERVICES:
+            svc.nice = int(o.get("side_nice") or 0)
     return out
 
 
@@ -222,7 +254,8 @@ def recorder_service(o: dict[str, str], run_dir: str) -> Service:
     """The recorder of one run: every topic into ``<run dir>/recording.mcap`` (a restart writes the next name)."""
     rig = ["--rig", o["rig"]] + (["--config", str(Path(o["config"]).expanduser().resolve())] if o.get("config") else [])
     return Service("recorder", ["record", "-o", str(Path(run_dir) / "recording.mcap"),
-                                "--connect", connect_of(o["listen"]), *rig])
+                                "--frames", o["record_frames"], "--frame-hz", o["record_frame_hz"],
+                                "--connect", connect_of(o["listen"]), *rig], nice=int(o.get("side_nice") or 0))
 
 
 class Up:

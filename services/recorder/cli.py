@@ -1,6 +1,7 @@
 """`softstewart record` and `softstewart replay`: bus topics to an MCAP file and back.
 
-    softstewart record [TOPICS...] -o FILE.mcap [--seconds S] [--frames raw|png]   (no topics: every topic)
+    softstewart record [TOPICS...] -o FILE.mcap [--seconds S] [--frames raw|png|jpeg] [--frame-hz N]
+                                                                          (no topics: every topic)
     softstewart replay FILE.mcap [TOPICS...] [--speed 1] [--keep-stamps]
 
 An existing FILE is never overwritten: the recording goes to the next free FILE-N.mcap.
@@ -33,8 +34,12 @@ def register(app: typer.Typer) -> None:
         topics: Optional[list[str]] = typer.Argument(None, help="topic names (default: every topic)"),
         output: Path = typer.Option(..., "-o", "--output", help="the MCAP file to write"),
         seconds: float = typer.Option(0.0, help="stop after this many seconds (0: until SIGINT/SIGTERM)"),
-        frames: str = typer.Option("raw", help="camera frames as raw (foxglove.RawImage, zstd chunks; cheap) | "
-                                               "png (foxglove.CompressedImage; smaller, costly at 60 Hz)"),
+        frames: str = typer.Option("raw", help="camera frames as raw (foxglove.RawImage, zstd chunks; lossless, "
+                                               "cheap, ~0.9 MB each) | png (foxglove.CompressedImage; lossless, "
+                                               "half the bytes, costly at 60 Hz) | jpeg (foxglove.CompressedImage; "
+                                               "lossy, a tenth of the bytes)"),
+        frame_hz: float = typer.Option(0.0, "--frame-hz", help="keep at most this many camera frames a second "
+                                                               "(0: every frame; the sim renders 60)"),
         preset: PresetOpt = None,
         config: ConfigOpt = None,
         set_: SetOpt = None,
@@ -60,8 +65,10 @@ def register(app: typer.Typer) -> None:
             fail(f"unknown topic(s) {', '.join(unknown)}; known: {', '.join(sorted(TOPICS))}")
         if seconds < 0:
             fail("--seconds must be >= 0")
-        if frames not in ("raw", "png"):
-            fail(f"--frames must be raw or png, got {frames!r}")
+        if frames not in ("raw", "png", "jpeg"):
+            fail(f"--frames must be raw, png or jpeg, got {frames!r}")
+        if frame_hz < 0:
+            fail("--frame-hz must be >= 0 (0: every frame)")
         if not output.parent.is_dir():
             fail(f"no directory {output.parent} for {output.name}")
         path = free_path(output)
@@ -70,15 +77,19 @@ def register(app: typer.Typer) -> None:
         cliutil.stop_on_signals(stop)
         sess = cliutil.session(cfg)
         with sess:
-            rec = Recorder(sess, cfg.bus.rig, names, path, frame_format=frames)
-            log.info("recording %d topics of rig %r into %s", len(names), cfg.bus.rig, path)
+            rec = Recorder(sess, cfg.bus.rig, names, path, frame_format=frames, frame_hz=frame_hz)
+            log.info("recording %d topics of rig %r into %s (frames: %s%s)", len(names), cfg.bus.rig, path, frames,
+                     f" at {frame_hz:g} Hz" if frame_hz else "")
             t0 = time.monotonic()
             while not stop.wait(0.2):
                 if seconds and time.monotonic() - t0 >= seconds:
                     break
             counts = rec.close()
         dropped = {k: v for k, v in rec.dropped.items() if v}
-        log.info("recorded %s into %s%s", json.dumps(counts), path,
+        size_mb = path.stat().st_size / 1e6
+        minutes = max(time.monotonic() - t0, 1e-3) / 60
+        log.info("recorded %s into %s (%.1f MB, %.1f MB/min%s)%s", json.dumps(counts), path, size_mb,
+                 size_mb / minutes, f", {rec.thinned} frames left out for --frame-hz" if rec.thinned else "",
                  f"; dropped {json.dumps(dropped)} ({rec.last_error})" if dropped else "")
 
     @app.command()

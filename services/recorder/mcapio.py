@@ -4,11 +4,13 @@ Each topic is one MCAP channel (topic = its key expression, metadata ``topic`` =
 its name in shared/topics.py) with message encoding ``json``. Its schema is the
 msgspec struct's own JSON schema (``msgspec.json.schema`` of a field-named copy:
 the wire form is a compact array, which no viewer could label). Frames are
-lossless, so that perception run on a replayed recording sees the pixels it saw
-live: ``raw`` (foxglove.RawImage, mono8; the MCAP chunks are zstd-compressed) or
-``png`` (foxglove.CompressedImage). Raw is the default because a 1280x720 PNG
-costs several times more to encode and decode than zstd does for the same bytes,
-too much for 60 frames a second beside the control loop.
+``raw`` (foxglove.RawImage, mono8; the MCAP chunks are zstd-compressed) or
+``png`` (foxglove.CompressedImage), both lossless, so that perception run on a
+replayed recording sees the very pixels it saw live; or ``jpeg``
+(foxglove.CompressedImage), lossy but a tenth of raw's bytes at
+``JPEG_QUALITY``, for long recordings (`just up record=1`). Raw is
+`softstewart record`'s default because a 1280x720 PNG costs several times more
+to encode and decode than zstd does for the same bytes.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from shared import schemas as s
 from shared.topics import topic
 
 ENCODING = "json"
-FRAME_FORMATS = ("raw", "png")
+FRAME_FORMATS = ("raw", "png", "jpeg")
+JPEG_QUALITY = 80  # above it the bytes double and perception's estimates come no closer to the raw frames'
+                   # (the sensor noise, not the compression, is what moves them)
 
 _TIME = {
     "type": "object",
@@ -102,13 +106,16 @@ def encode(name: str, msg: s.Msg, frame_format: str = "raw") -> bytes:
         import numpy as np
 
         img = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
-        # zlib level 1, Huffman coding only: the cheapest lossless PNG, and the smallest for the sim's noisy frames
-        params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-        ok, png = cv2.imencode(".png", img, params)
+        if frame_format == "png":
+            # zlib level 1, Huffman coding only: the cheapest lossless PNG, the smallest for the sim's noisy frames
+            ok, enc = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1,
+                                                 cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+        else:
+            ok, enc = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         if not ok:
-            raise ValueError("PNG encoding failed")
-        head["format"] = "png"
-        return json.dumps(head).encode()[:-1] + b', "data": "' + base64.b64encode(png.tobytes()) + b'"}'
+            raise ValueError(f"{frame_format} encoding failed")
+        head["format"] = frame_format
+        return json.dumps(head).encode()[:-1] + b', "data": "' + base64.b64encode(enc.tobytes()) + b'"}'
     tp = named(type(msg))
     return msgspec.json.encode(tp(**{f: getattr(msg, f) for f in msg.__struct_fields__}))
 

@@ -1,7 +1,8 @@
 """Record bus topics into an MCAP file, and put a recording back on the bus at its own pace.
 
 ``Recorder``: one raw subscriber per topic hands (topic, receive time, payload)
-to a queue on zenoh's thread; a writer thread decodes (bad payloads are counted
+to a queue on zenoh's thread (camera frames thinned to ``frame_hz`` there, before
+they are copied, on a grid of receive times so the rate is kept on average); a writer thread decodes (bad payloads are counted
 and dropped, as everywhere), converts (services/recorder/mcapio.py) and writes,
 so a slow disk or PNG encoding never blocks the bus. ``log_time`` is the
 receive time, ``publish_time`` the message's own stamp, ``sequence`` its seq.
@@ -53,9 +54,31 @@ def use_fast_zstd() -> None:
     mw.zstandard = Zstd
 
 
+class Thinner:
+    """Keeps messages at most ``hz`` a second (0: all) on a grid of their times, so the rate holds on average
+    whatever the jitter: one is due a period after the last was due, or, after a gap, a period after it."""
+
+    def __init__(self, hz: float):
+        if hz < 0:
+            raise ValueError(f"frame rate must be >= 0 (0: every frame), got {hz}")
+        self.period_ns = int(1e9 / hz) if hz > 0 else 0
+        self.due_ns: int | None = None
+        self.thinned = 0  # left out to keep the rate (not a loss: asked for)
+
+    def keep(self, t_ns: int) -> bool:
+        if not self.period_ns:
+            return True
+        if self.due_ns is not None and t_ns < self.due_ns:
+            self.thinned += 1
+            return False
+        due = (self.due_ns if self.due_ns is not None else t_ns) + self.period_ns
+        self.due_ns = due if due > t_ns else t_ns + self.period_ns
+        return True
+
+
 class Recorder:
     def __init__(self, session, rig: str, names: list[str], path: Path, frame_format: str = "raw",
-                 clock=time.time_ns):
+                 frame_hz: float = 0.0, clock=time.time_ns):
         from mcap.writer import Writer
 
         use_fast_zstd()
@@ -65,6 +88,7 @@ class Recorder:
         if frame_format not in mcapio.FRAME_FORMATS:
             raise ValueError(f"frame format must be one of {', '.join(mcapio.FRAME_FORMATS)}, got {frame_format!r}")
         self.frame_format = frame_format
+        self._thinner = Thinner(frame_hz)
         self.names = list(names)
         self.path = Path(path)
         self._clock = clock
@@ -89,13 +113,16 @@ class Recorder:
 
     def _handler(self, name: str):
         def handle(sample) -> None:
+            t_ns = self._clock()
+            if name == "frame" and not self._thinner.keep(t_ns):
+                return
             raw = sample.payload.to_bytes()
             with self._qlock:
                 if self._queued + len(raw) > QUEUE_BYTES:
                     self.dropped[name] += 1
                     return
                 self._queued += len(raw)
-            self._q.put((name, self._clock(), raw))
+            self._q.put((name, t_ns, raw))
 
         return handle
 
@@ -117,6 +144,11 @@ class Recorder:
             self.writer.add_message(self.channels[name], log_time=t_ns, data=data,
                                     publish_time=msg.stamp_ns or t_ns, sequence=msg.seq & 0xFFFFFFFF)
             self.counts[name] += 1
+
+    @property
+    def thinned(self) -> int:
+        """Camera frames left out to keep ``frame_hz``."""
+        return self._thinner.thinned
 
     def close(self) -> dict[str, int]:
         """Stop listening, write what is queued, finish the file; the per-topic counts written."""

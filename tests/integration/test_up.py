@@ -96,6 +96,11 @@ def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(t
         assert set(children) == {"router", "sim", "perception", "actuation", "learner", "supervisor", "dashboard",
                                  *(["recorder"] if extra else [])}
         assert f"dashboard: http://127.0.0.1:{dash}/" in out, out
+        # the services outside the control loop run below it: a page or a recording takes what it leaves
+        base = os.getpriority(os.PRIO_PROCESS, children["learner"])
+        for side in ("dashboard", *(["recorder"] if extra else [])):
+            assert os.getpriority(os.PRIO_PROCESS, children[side]) == min(19, base + 10), side
+        assert all(os.getpriority(os.PRIO_PROCESS, children[n]) == base for n in ("sim", "perception", "actuation"))
         logs = subprocess.run([sys.executable, "-m", "services.cli", "logs", "--runs", str(runs), "-n", "50"],
                               cwd=REPO, capture_output=True, text=True, timeout=30)
         assert logs.returncode == 0 and "supervisor | " in logs.stdout and "dashboard  | " in logs.stdout, logs
@@ -150,8 +155,15 @@ def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(t
             from mcap.reader import make_reader
 
             with open(run_dir / "recording.mcap", "rb") as f:
-                counts = make_reader(f).get_summary().statistics.channel_message_counts
+                summary = make_reader(f).get_summary()
+            counts = summary.statistics.channel_message_counts
             assert sum(counts.values()) > 100
+            # its camera frames are JPEG images at record_frame_hz (10), not the sim's 60 raw frames a second
+            frame_ch = next(c for c in summary.channels.values() if c.metadata["topic"] == "frame")
+            assert summary.schemas[frame_ch.schema_id].name == "foxglove.CompressedImage"
+            st_ = summary.statistics
+            seconds = (st_.message_end_time - st_.message_start_time) / 1e9
+            assert 0 < counts[frame_ch.id] <= 11 * seconds + 2, (counts[frame_ch.id], seconds)
         # `down` with nothing running says so
         p = subprocess.run([sys.executable, "-m", "services.launcher", "down", f"runs={runs}"], cwd=REPO,
                            capture_output=True, text=True, timeout=30)

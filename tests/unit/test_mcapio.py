@@ -61,3 +61,55 @@ def test_shifting_stamps_keeps_their_differences_and_clears_seq():
     m = s.Command(seq=9, stamp_ns=1000, state_capture_ns=900, action=(0.1, 0.2))
     out = mcapio.shift_stamps(m, 50)
     assert (out.seq, out.stamp_ns, out.state_capture_ns, out.action) == (0, 1050, 950, (0.1, 0.2))
+
+
+def test_jpeg_frames_give_perception_the_puck_and_plate_it_finds_on_the_raw_frames():
+    """`just up record=1` keeps JPEG frames: lossy, but perception must find the same rig in them."""
+    import math
+
+    from services.perception.calibration import intrinsics
+    from services.perception.estimator import Estimator
+    from services.sim.render import Renderer
+    from shared.config import load_config
+
+    cfg = load_config()
+    r = Renderer(cfg, seed=0)
+    intr = intrinsics(cfg.camera)
+    raw_est, jpeg_est = Estimator(cfg, intr.K, intr.dist), Estimator(cfg, intr.K, intr.dist)
+    sizes = []
+    try:
+        for i in range(3):
+            img = r.render((0.04 * math.sin(i), -0.03 * math.cos(i), 0.0), (0.05 * i - 0.05, 0.03 * i))
+            f = s.Frame(capture_stamp_ns=1_000_000_000 + i * 16_666_667, width=img.shape[1], height=img.shape[0],
+                        data=img.tobytes())
+            rec = mcapio.encode("frame", f, "jpeg")
+            sizes.append(len(rec))
+            back = mcapio.decode("frame", rec)
+            assert (back.width, back.height, back.capture_stamp_ns) == (f.width, f.height, f.capture_stamp_ns)
+            a = raw_est.process(img, f.capture_stamp_ns)
+            b = jpeg_est.process(np.frombuffer(back.data, np.uint8).reshape(back.height, back.width),
+                                 f.capture_stamp_ns)
+            assert a.puck_valid and a.plate_valid and (b.puck_valid, b.plate_valid) == (True, True)
+            assert math.dist(a.puck_xy_m, b.puck_xy_m) < 1e-3  # within a millimetre (tracking noise: ~0.3 mm)
+            assert max(abs(x - y) for x, y in zip(a.plate_rpy_rad, b.plate_rpy_rad, strict=True)) < math.radians(0.5)
+    finally:
+        raw_est.close()
+        jpeg_est.close()
+    assert json.loads(rec)["format"] == "jpeg" and mcapio.schema("frame", "jpeg")[0] == "foxglove.CompressedImage"
+    assert max(sizes) < len(f.data) / 6  # base64 and all, a sixth of the raw frame at most
+
+
+def test_a_recording_thinned_to_10_hz_keeps_10_of_the_sims_60_frames_a_second_whatever_the_jitter():
+    from services.recorder.service import Thinner
+
+    rng = np.random.default_rng(1)
+    th = Thinner(10.0)
+    t = (np.arange(600) * 16_666_667 + rng.integers(-3_000_000, 3_000_000, 600)).tolist()  # 10 s at 60 Hz
+    kept = [x for x in t if th.keep(x)]
+    assert len(kept) in (100, 101) and th.thinned == 600 - len(kept)
+    assert min(np.diff(kept)) > 0.06e9  # never two in a burst
+    # after a gap (the sim paused), the next frame is kept and the grid starts from it
+    assert th.keep(t[-1] + 5_000_000_000) and not th.keep(t[-1] + 5_050_000_000)
+    assert all(Thinner(0).keep(x) for x in t[:10])
+    with pytest.raises(ValueError, match="frame rate"):
+        Thinner(-1)
