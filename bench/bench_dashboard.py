@@ -1,21 +1,26 @@
 """What the dashboard costs on the rig host, as one JSON object: its CPU with and without a page open,
-and the learner's deadline misses in both.
+and the learner's deadline misses in each case.
 
 Runs the simulated stack as separate processes (router, sim serve, perception,
-actuation, learner, supervisor, dashboard), starts a run (default: NN-MPPI at
-the CPU preset, as `just up` does), then measures ``--seconds`` with no page
-open and ``--seconds`` with one headless Chromium page on the dashboard, ``--rounds``
-times in turn (the browser stays up, on a blank page, between the page's turns):
+actuation, learner, supervisor, dashboard; the dashboard at the launcher's
+``side_nice``, as `just up` starts it), starts a run (default: NN-MPPI at the
+centre preset, as `just up` does), then measures ``--seconds`` in each of three
+phases, ``--rounds`` times in turn: no page open; one headless Chromium page on
+the dashboard, the browser at the same priority as the services; the same page
+in a browser at ``--browser-nice`` (what the README tells a lab to do on a
+two-core rig host). Both browsers stay up, on a blank page, between their turns.
+Per phase:
 
-* the dashboard's CPU (user + system time from /proc, % of one core), and the
-  browser's (all its processes);
-* the frames per second the page drew;
+* every service's CPU (user + system time from /proc, % of one core), the
+  browser's by Chromium process type, and the page's main-thread time by kind
+  (script, layout, style; Performance.getMetrics);
+* the camera frames per second the page drew and the bytes it received;
 * the learner's deadline misses (its LearnerStats) per 1000 control steps.
 
     .venv/bin/python bench/bench_dashboard.py [--seconds 30] [--rounds 2] [--algo mppi] [--preset center]
 
 CPU and load average are printed alongside: on a shared host the neighbours
-move the misses more than the page does, so compare the two phases of one run.
+move the misses more than the page does, so compare the phases of one run.
 """
 
 from __future__ import annotations
@@ -91,8 +96,10 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--algo", default="mppi")
     ap.add_argument("--preset", default="center")
-    ap.add_argument("--rounds", type=int, default=2, help="alternations of no page / one page")
+    ap.add_argument("--rounds", type=int, default=2, help="alternations of no page / one page / one niced page")
+    ap.add_argument("--browser-nice", type=int, default=10, help="niceness of the second browser")
     a = ap.parse_args()
+    from services.launcher.service import DEFAULTS as UP_DEFAULTS
     from tests.browser import Browser, chromium
 
     if chromium() is None:  # not a failure of the code: `just bench` goes on to the next benchmark
@@ -106,12 +113,13 @@ def main() -> int:
     runs = f'supervisor.runs_dir="{tmp / "runs"}"'
     procs: dict[str, subprocess.Popen] = {}
 
-    def start(name, *args):
+    def start(name, *args, nice: int = 0):
         log = open(tmp / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=REPO, stdout=log,
+        pre = ["nice", "-n", str(nice)] if nice else []
+        procs[name] = subprocess.Popen([*pre, sys.executable, "-m", "services.cli", *args], cwd=REPO, stdout=log,
                                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
 
-    browser = None
+    browsers = []
     try:
         start("router", "router", "--listen", ep)
         time.sleep(1.0)
@@ -119,7 +127,8 @@ def main() -> int:
         start("perception", "perception", "--preset", a.preset, *c)
         start("supervisor", "supervisor", "--preset", a.preset, *c, "--set", runs)
         start("learner", "learner", *c, "--set", runs)
-        start("dashboard", "dashboard", "--port", str(dport), "--preset", a.preset, *c)
+        start("dashboard", "dashboard", "--port", str(dport), "--preset", a.preset, *c,
+              nice=int(UP_DEFAULTS["side_nice"]))
         deadline = time.monotonic() + 60
         while not link.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -139,38 +148,44 @@ def main() -> int:
             while time.monotonic() < deadline and ((m := stats.latest()) is None or m.step < 30):
                 time.sleep(0.5)
 
-            browser = Browser()
-            page = browser.open("about:blank")
+            browsers.append(Browser())
+            browsers.append(Browser(nice=a.browser_nice))
+            pages = [b.open("about:blank") for b in browsers]
+            for page in pages:
+                page.call("Performance.enable")
 
-            page.call("Performance.enable")
-
-            def metrics() -> dict[str, float]:
+            def metrics(page) -> dict[str, float]:
                 got = {m["name"]: m["value"] for m in page.call("Performance.getMetrics")["metrics"]}
                 return {k: got.get(k, 0.0) for k in PAGE_METRICS}
 
             def services_cpu() -> dict[str, float]:
                 return {n: cpu_s(p.pid) for n, p in procs.items()}
 
-            def page_count(expr: str) -> float:
+            def page_count(page, expr: str) -> float:
                 return page.eval(f"window.dash ? ({expr} || 0) : 0")
 
-            def phase(viewing: bool) -> dict:
+            def phase(which: int | None) -> dict:
+                """``which`` browser shows the page (None: no page)."""
+                viewing = which is not None
+                page, browser = (pages[which], browsers[which]) if viewing else (pages[0], browsers[0])
                 if viewing:
                     page.call("Page.navigate", {"url": f"http://127.0.0.1:{dport}/"})
                     page.wait("window.dash && dash.frames > 5", 30, "the page's first frames")
-                s0, c0, m0 = stats.latest(), services_cpu(), metrics()
-                b0 = browser_cpu_s(browser.proc.pid)
-                f0, w0 = page_count("dash.frames"), page_count("dash.bytes")
+                s0, c0, m0 = stats.latest(), services_cpu(), metrics(page)
+                b0 = {i: browser_cpu_s(b.proc.pid) for i, b in enumerate(browsers)}
+                f0, w0 = page_count(page, "dash.frames"), page_count(page, "dash.bytes")
                 t0 = time.monotonic()
                 time.sleep(a.seconds)
                 dt = time.monotonic() - t0
-                s1, c1, m1 = stats.latest(), services_cpu(), metrics()
-                b1 = browser_cpu_s(browser.proc.pid)
-                out = {"seconds": dt, "cpu_s": {n: c1[n] - c0[n] for n in c1},
-                       "browser_cpu_s": {k: v - b0.get(k, 0.0) for k, v in b1.items()},
+                s1, c1, m1 = stats.latest(), services_cpu(), metrics(page)
+                bcpu: dict[str, float] = {}
+                for i, b in enumerate(browsers):
+                    for k, v in browser_cpu_s(b.proc.pid).items():
+                        bcpu[k] = bcpu.get(k, 0.0) + v - b0[i].get(k, 0.0)
+                out = {"seconds": dt, "cpu_s": {n: c1[n] - c0[n] for n in c1}, "browser_cpu_s": bcpu,
                        "page_s": {k: m1[k] - m0[k] for k in PAGE_METRICS} if viewing else {},
-                       "frames": (page_count("dash.frames") - f0) if viewing else 0,
-                       "ws_bytes": (page_count("dash.bytes") - w0) if viewing else 0,
+                       "frames": (page_count(page, "dash.frames") - f0) if viewing else 0,
+                       "ws_bytes": (page_count(page, "dash.bytes") - w0) if viewing else 0,
                        "steps": s1.step - s0.step, "misses": s1.deadline_misses - s0.deadline_misses,
                        "plan_ms_p99": s1.plan_ms_p99}
                 if viewing:
@@ -178,10 +193,11 @@ def main() -> int:
                     time.sleep(1.0)
                 return out
 
-            phases: dict[str, list[dict]] = {"no_page": [], "one_page": []}
+            phases: dict[str, list[dict]] = {"no_page": [], "one_page": [], "one_page_niced_browser": []}
             for _ in range(a.rounds):
-                phases["no_page"].append(phase(False))
-                phases["one_page"].append(phase(True))
+                phases["no_page"].append(phase(None))
+                phases["one_page"].append(phase(0))
+                phases["one_page_niced_browser"].append(phase(1))
             stats.close()
 
         def total(ph: list[dict]) -> dict:
@@ -211,12 +227,13 @@ def main() -> int:
         print(json.dumps({
             "bench": "dashboard", "cpu": cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(),
             "algo": a.algo, "preset": a.preset, "seconds_per_phase": a.seconds, "rounds": a.rounds,
-            "no_page": total(phases["no_page"]), "one_page": total(phases["one_page"]),
+            "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
+            **{k: total(v) for k, v in phases.items()},
         }))
         return 0
     finally:
-        if browser is not None:
-            browser.close()
+        for b in browsers:
+            b.close()
         for name in reversed(list(procs)):
             p = procs[name]
             if p.poll() is None:

@@ -32,7 +32,7 @@ class CDPError(RuntimeError):
 
 
 class Browser:
-    def __init__(self, exe: str | None = None):
+    def __init__(self, exe: str | None = None, nice: int = 0):
         exe = exe or chromium()
         if exe is None:
             raise CDPError("no chromium on PATH")
@@ -44,6 +44,8 @@ class Browser:
             a, b = os.dup(to_chrome_r), os.dup(from_chrome_w)
             os.dup2(a, 3)
             os.dup2(b, 4)
+            if nice:  # the browser as a lab runs it beside the rig's services (`nice -n 10 chromium`)
+                os.nice(nice)
 
         self.log = tempfile.NamedTemporaryFile(prefix="softstewart-chromium-", suffix=".log", delete=False)
         self.proc = subprocess.Popen(

@@ -1,9 +1,9 @@
 """The dashboard service: the run live in a browser page, and its controls (`softstewart dashboard`).
 
 Bus side: typed subscribers feed a ``Board`` (services/dashboard/hub.py) on zenoh's
-threads. The camera topic is subscribed to only while a page is open (the sim's
-frames are ~55 MB/s that the router would otherwise copy to this process for
-nothing), and a frame's payload is kept as zenoh delivered it, uncopied, until one
+threads. The camera and detections topics are subscribed to only while a page is
+open (the sim's frames are ~55 MB/s that the router would otherwise copy to this
+process for nothing), and a frame's payload is kept as zenoh delivered it, uncopied, until one
 is picked for a page. A helper thread polls liveliness and the topic rates once a second.
 
 Web side (aiohttp, one process, no CDN: the page is static/index.html with
@@ -62,7 +62,7 @@ class Dashboard:
         self._det_lock = threading.Lock()
         self._dets: deque[s.Detections] = deque(maxlen=DETECTIONS_KEPT)
         self._det_t = -1e9  # when the last detections came
-        self.subs.append(Subscriber(session, "detections", self.rig, on_msg=self._on_detections))
+        self._det_sub = None  # detections, like frames, only while a page is open
         self.viewers = 0  # open pages; the camera topic is subscribed to only while there is one
         self._frame_lock = threading.Lock()
         self._frames: deque[tuple[int, object]] = deque(maxlen=FRAMES_KEPT)  # (frame number, zenoh payload)
@@ -94,8 +94,11 @@ class Dashboard:
     # -- pages come and go (the event loop) ----------------------------------------------------
     def attach(self) -> None:
         """A page opened: the first one subscribes to the camera."""
+        from shared.bus import Subscriber
+
         self.viewers += 1
         if self._frame_sub is None:
+            self._det_sub = Subscriber(self.session, "detections", self.rig, on_msg=self._on_detections)
             self._frame_sub = self.session.declare_subscriber(topic("frame").key(self.rig), self._on_frame)
             log.info("a page is open: receiving camera frames")
 
@@ -103,14 +106,22 @@ class Dashboard:
         """A page closed: the last one unsubscribes, and the kept frames go."""
         self.viewers -= 1
         if self.viewers <= 0 and self._frame_sub is not None:
-            sub, self._frame_sub = self._frame_sub, None
-            try:
-                sub.undeclare()
-            except Exception as e:  # the session is closing
-                log.debug("undeclaring the frame subscriber: %s", e)
-            with self._frame_lock:
-                self._frames.clear()
+            self._drop_camera()
             log.info("no page is open: camera frames no longer received")
+
+    def _drop_camera(self) -> None:
+        sub, self._frame_sub = self._frame_sub, None
+        det, self._det_sub = self._det_sub, None
+        try:
+            sub.undeclare()
+        except Exception as e:  # the session is closing
+            log.debug("undeclaring the frame subscriber: %s", e)
+        if det is not None:
+            det.close()
+        with self._frame_lock:
+            self._frames.clear()
+        with self._det_lock:
+            self._dets.clear()
 
     # -- the health thread ---------------------------------------------------------------------
     def _health_loop(self) -> None:
@@ -233,11 +244,7 @@ class Dashboard:
         for sub in self.subs:
             sub.close()
         if self._frame_sub is not None:
-            try:
-                self._frame_sub.undeclare()
-            except Exception:
-                pass
-            self._frame_sub = None
+            self._drop_camera()
 
 
 def make_app(dash: Dashboard, fps: float = 15.0, token: str = ""):

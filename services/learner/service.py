@@ -45,6 +45,7 @@ can be written.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -449,6 +450,11 @@ class LearnerService:
             self._guard = None
         self.chain = TransitionChain(cfg.reward)
         self.sent.clear()
+        # what lives now (torch's modules, the agent, its rebuilt buffer) lives as long as the run: out of the
+        # collector's sight, so that a full collection mid-run (it scans all of them) cannot stall plans for
+        # several periods
+        gc.collect()
+        gc.freeze()
         self.stats = LatencyStats()  # building the agent is not a missed deadline
         self._stopped_saved = False
         self._rephase = True

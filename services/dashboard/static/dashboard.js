@@ -2,15 +2,14 @@
 //
 // Kept light for a browser on the rig's own cores: messages only store what came, and one
 // requestAnimationFrame loop draws what changed: the camera when a new frame is decoded, the plate
-// when a new snapshot came (at most SNAP_HZ), the error plot and the text panels at most SLOW_HZ and only
-// when their content changed (text is written only when it differs, so no needless layout).
+// when a new snapshot came, the error plot and the text panels at most SLOW_HZ and only when their
+// content changed (text is written only when it differs, so no needless layout).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
 // the camera rate the page asks for (the server caps it at its --fps); 10 fps is the least the page promises
 const ASK_FPS = Math.max(1, Number(params.get("fps")) || 12);
-const SNAP_HZ = 10; // plate redraws
 const SLOW_HZ = 2; // plot and text panels
 // the page's state, also read by the tests and the benchmark (frames and snapshots drawn, bytes received)
 const D = (window.dash = {
@@ -54,6 +53,7 @@ function onFrame(buf) {
     D.frame = head;
     D.decoded++;
     dirty.camera = true;
+    lastImgAt = performance.now();
     kick();
   }).catch(() => {}).finally(() => {
     decoding = false;
@@ -82,29 +82,29 @@ function onJson(m) {
   D.snapshots++;
   dirty.plate = dirty.text = true;
   if (!D.img) dirty.camera = true;
-  kick();
+  if (performance.now() - lastImgAt > FLOWING_MS) kick();
 }
 
 // ---- the one drawing loop: a requestAnimationFrame callback asked for only when something is to draw
-// (an idle page asks for no frames at all), throttled draws come back by a timer when they are due
-const last = { plate: 0, slow: 0 };
-let frameAsked = false, timer = null;
+// (each one costs the browser a composited frame, drawn or not): while camera frames flow, everything
+// else is drawn in the camera's frames; without them, a snapshot asks for one. The plot and the text
+// panels are drawn at most SLOW_HZ, a timer bringing them back when they are due and nothing else comes
+const FLOWING_MS = 250; // camera frames came this recently: they will ask for the next drawing frame
+let frameAsked = false, timer = null, lastImgAt = -1e9, lastSlow = -1e9;
 function kick() {
   if (!frameAsked) { frameAsked = true; requestAnimationFrame(frame); }
 }
 function frame(now) {
   frameAsked = false;
   if (dirty.camera) { dirty.camera = false; drawCamera(); }
-  if (dirty.plate && now - last.plate >= 1000 / SNAP_HZ) { dirty.plate = false; last.plate = now; drawPlate(); }
-  if ((dirty.plot || dirty.text) && now - last.slow >= 1000 / SLOW_HZ) {
-    last.slow = now;
+  if (dirty.plate) { dirty.plate = false; drawPlate(); }
+  if ((dirty.plot || dirty.text) && now - lastSlow >= 1000 / SLOW_HZ) {
+    lastSlow = now;
     if (dirty.plot) { dirty.plot = false; drawPlot(); }
     if (dirty.text) { dirty.text = false; drawRun(); drawHealth(); }
   }
-  if ((dirty.plate || dirty.plot || dirty.text) && timer === null) {
-    const due = Math.min(dirty.plate ? last.plate + 1000 / SNAP_HZ : Infinity,
-      dirty.plot || dirty.text ? last.slow + 1000 / SLOW_HZ : Infinity);
-    timer = setTimeout(() => { timer = null; kick(); }, Math.max(0, due - now));
+  if ((dirty.plot || dirty.text) && timer === null && now - lastImgAt > FLOWING_MS) {
+    timer = setTimeout(() => { timer = null; kick(); }, Math.max(0, lastSlow + 1000 / SLOW_HZ - now));
   }
 }
 
