@@ -85,3 +85,25 @@ def test_a_router_that_dies_is_started_again_not_the_end_of_the_rig(tmp_path, mo
     router = _die_and_restart(u, clock, "router")
     assert router.alive() and router.restarts == 1
     assert {s.name: s.proc.pid for s in u.services if s.name != "router"} == others  # nothing else restarted
+
+
+def test_the_services_outside_the_control_loop_start_niced_and_record_1_keeps_jpeg_frames_at_10_hz(tmp_path):
+    import pytest
+
+    from services.launcher.service import UpError, plan_services, recorder_service
+
+    _, o = parse_args([f"runs={tmp_path}"])
+    svcs = {s.name: s for s in plan_services(o, tmp_path / "tty")}
+    assert svcs["dashboard"].nice == 10
+    assert all(svcs[n].nice == 0 for n in ("router", "sim", "perception", "actuation", "learner", "supervisor"))
+    assert svcs["dashboard"].command()[:3] == ["nice", "-n", "10"] and svcs["learner"].command()[0] != "nice"
+    rec = recorder_service(o, str(tmp_path / "run"))
+    assert rec.nice == 10
+    assert rec.args[rec.args.index("--frames") + 1] == "jpeg" and rec.args[rec.args.index("--frame-hz") + 1] == "10"
+    _, o = parse_args([f"runs={tmp_path}", "side_nice=0", "record_frames=raw", "record_frame_hz=0"])
+    assert all(s.nice == 0 for s in plan_services(o, tmp_path / "tty"))
+    assert recorder_service(o, str(tmp_path)).command()[0] != "nice"
+    for bad, key in (("side_nice=20", "side_nice"), ("record_frames=gif", "record_frames"),
+                     ("record_frame_hz=-1", "record_frame_hz")):
+        with pytest.raises(UpError, match=key):
+            parse_args([bad])
