@@ -1,21 +1,26 @@
 """What the dashboard costs on the rig host, as one JSON object: its CPU with and without a page open,
-and the learner's deadline misses in both.
+and the learner's deadline misses in each case.
 
 Runs the simulated stack as separate processes (router, sim serve, perception,
-actuation, learner, supervisor, dashboard), starts a run (default: NN-MPPI at
-the CPU preset, as `just up` does), then measures ``--seconds`` with no page
-open and ``--seconds`` with one headless Chromium page on the dashboard, ``--rounds``
-times in turn (the browser stays up, on a blank page, between the page's turns):
+actuation, learner, supervisor, dashboard; the dashboard at the launcher's
+``side_nice``, as `just up` starts it), starts a run (default: NN-MPPI at the
+centre preset, as `just up` does), then measures ``--seconds`` in each of three
+phases, ``--rounds`` times in turn: no page open; one headless Chromium page on
+the dashboard, the browser at the same priority as the services; the same page
+in a browser at ``--browser-nice`` (what the README tells a lab to do on a
+two-core rig host). Both browsers stay up, on a blank page, between their turns.
+Per phase:
 
-* the dashboard's CPU (user + system time from /proc, % of one core), and the
-  browser's (all its processes);
-* the frames per second the page drew;
+* every service's CPU (user + system time from /proc, % of one core), the
+  browser's by Chromium process type, and the page's main-thread time by kind
+  (script, layout, style; Performance.getMetrics);
+* the camera frames per second the page drew and the bytes it received;
 * the learner's deadline misses (its LearnerStats) per 1000 control steps.
 
     .venv/bin/python bench/bench_dashboard.py [--seconds 30] [--rounds 2] [--algo mppi] [--preset center]
 
 CPU and load average are printed alongside: on a shared host the neighbours
-move the misses more than the page does, so compare the two phases of one run.
+move the misses more than the page does, so compare the phases of one run.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import socket
 import subprocess
 import sys
@@ -54,18 +60,28 @@ def cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / TICK
 
 
-def session_cpu_s(sid: int) -> float:
-    """CPU seconds of every live process in session ``sid`` (a browser and its helpers)."""
-    total = 0.0
+def browser_cpu_s(sid: int) -> dict[str, float]:
+    """CPU seconds of the browser's processes in session ``sid``, by Chromium's process type."""
+    out: dict[str, float] = {}
     for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            try:
-                f = (p / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
+        if not p.name.isdigit():
+            continue
+        try:
+            f = (p / "stat").read_text().rsplit(")", 1)[1].split()
+            if int(f[3]) != sid:
                 continue
-            if int(f[3]) == sid:
-                total += (int(f[11]) + int(f[12])) / TICK
-    return total
+            cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        m = re.search(r"--type=(\S+)", cmd)  # Chromium rewrites its children's command lines: no NULs to split on
+        kind = m.group(1) if m else "browser"
+        kind = "gpu" if kind == "gpu-process" else kind
+        out[kind] = out.get(kind, 0.0) + (int(f[11]) + int(f[12])) / TICK
+    return out
+
+
+# the page's main thread (Performance.getMetrics, cumulative seconds): where the renderer's time goes
+PAGE_METRICS = ("TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration")
 
 
 def cpu_model() -> str:
@@ -80,8 +96,10 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--algo", default="mppi")
     ap.add_argument("--preset", default="center")
-    ap.add_argument("--rounds", type=int, default=2, help="alternations of no page / one page")
+    ap.add_argument("--rounds", type=int, default=2, help="alternations of no page / one page / one niced page")
+    ap.add_argument("--browser-nice", type=int, default=10, help="niceness of the second browser")
     a = ap.parse_args()
+    from services.launcher.service import DEFAULTS as UP_DEFAULTS
     from tests.browser import Browser, chromium
 
     if chromium() is None:  # not a failure of the code: `just bench` goes on to the next benchmark
@@ -95,12 +113,13 @@ def main() -> int:
     runs = f'supervisor.runs_dir="{tmp / "runs"}"'
     procs: dict[str, subprocess.Popen] = {}
 
-    def start(name, *args):
+    def start(name, *args, nice: int = 0):
         log = open(tmp / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=REPO, stdout=log,
+        pre = ["nice", "-n", str(nice)] if nice else []
+        procs[name] = subprocess.Popen([*pre, sys.executable, "-m", "services.cli", *args], cwd=REPO, stdout=log,
                                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
 
-    browser = None
+    browsers = []
     try:
         start("router", "router", "--listen", ep)
         time.sleep(1.0)
@@ -108,7 +127,8 @@ def main() -> int:
         start("perception", "perception", "--preset", a.preset, *c)
         start("supervisor", "supervisor", "--preset", a.preset, *c, "--set", runs)
         start("learner", "learner", *c, "--set", runs)
-        start("dashboard", "dashboard", "--port", str(dport), "--preset", a.preset, *c)
+        start("dashboard", "dashboard", "--port", str(dport), "--preset", a.preset, *c,
+              nice=int(UP_DEFAULTS["side_nice"]))
         deadline = time.monotonic() + 60
         while not link.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -128,23 +148,44 @@ def main() -> int:
             while time.monotonic() < deadline and ((m := stats.latest()) is None or m.step < 30):
                 time.sleep(0.5)
 
-            browser = Browser()
-            page = browser.open("about:blank")
+            browsers.append(Browser())
+            browsers.append(Browser(nice=a.browser_nice))
+            pages = [b.open("about:blank") for b in browsers]
+            for page in pages:
+                page.call("Performance.enable")
 
-            def phase(viewing: bool) -> dict:
+            def metrics(page) -> dict[str, float]:
+                got = {m["name"]: m["value"] for m in page.call("Performance.getMetrics")["metrics"]}
+                return {k: got.get(k, 0.0) for k in PAGE_METRICS}
+
+            def services_cpu() -> dict[str, float]:
+                return {n: cpu_s(p.pid) for n, p in procs.items()}
+
+            def page_count(page, expr: str) -> float:
+                return page.eval(f"window.dash ? ({expr} || 0) : 0")
+
+            def phase(which: int | None) -> dict:
+                """``which`` browser shows the page (None: no page)."""
+                viewing = which is not None
+                page, browser = (pages[which], browsers[which]) if viewing else (pages[0], browsers[0])
                 if viewing:
                     page.call("Page.navigate", {"url": f"http://127.0.0.1:{dport}/"})
                     page.wait("window.dash && dash.frames > 5", 30, "the page's first frames")
-                s0, d0 = stats.latest(), cpu_s(procs["dashboard"].pid)
-                b0 = session_cpu_s(browser.proc.pid)
-                f0 = page.eval("window.dash ? dash.frames : 0")
+                s0, c0, m0 = stats.latest(), services_cpu(), metrics(page)
+                b0 = {i: browser_cpu_s(b.proc.pid) for i, b in enumerate(browsers)}
+                f0, w0 = page_count(page, "dash.frames"), page_count(page, "dash.bytes")
                 t0 = time.monotonic()
                 time.sleep(a.seconds)
                 dt = time.monotonic() - t0
-                s1, d1 = stats.latest(), cpu_s(procs["dashboard"].pid)
-                out = {"seconds": dt, "dashboard_cpu_s": d1 - d0,
-                       "browser_cpu_s": session_cpu_s(browser.proc.pid) - b0,
-                       "frames": (page.eval("window.dash ? dash.frames : 0") - f0) if viewing else 0,
+                s1, c1, m1 = stats.latest(), services_cpu(), metrics(page)
+                bcpu: dict[str, float] = {}
+                for i, b in enumerate(browsers):
+                    for k, v in browser_cpu_s(b.proc.pid).items():
+                        bcpu[k] = bcpu.get(k, 0.0) + v - b0[i].get(k, 0.0)
+                out = {"seconds": dt, "cpu_s": {n: c1[n] - c0[n] for n in c1}, "browser_cpu_s": bcpu,
+                       "page_s": {k: m1[k] - m0[k] for k in PAGE_METRICS} if viewing else {},
+                       "frames": (page_count(page, "dash.frames") - f0) if viewing else 0,
+                       "ws_bytes": (page_count(page, "dash.bytes") - w0) if viewing else 0,
                        "steps": s1.step - s0.step, "misses": s1.deadline_misses - s0.deadline_misses,
                        "plan_ms_p99": s1.plan_ms_p99}
                 if viewing:
@@ -152,20 +193,32 @@ def main() -> int:
                     time.sleep(1.0)
                 return out
 
-            phases: dict[str, list[dict]] = {"no_page": [], "one_page": []}
+            phases: dict[str, list[dict]] = {"no_page": [], "one_page": [], "one_page_niced_browser": []}
             for _ in range(a.rounds):
-                phases["no_page"].append(phase(False))
-                phases["one_page"].append(phase(True))
+                phases["no_page"].append(phase(None))
+                phases["one_page"].append(phase(0))
+                phases["one_page_niced_browser"].append(phase(1))
             stats.close()
 
         def total(ph: list[dict]) -> dict:
             t = sum(p["seconds"] for p in ph)
             steps = sum(p["steps"] for p in ph)
+
+            def pct(key: str) -> dict[str, float]:
+                names = sorted({n for p in ph for n in p[key]})
+                return {n: round(100 * sum(p[key].get(n, 0.0) for p in ph) / t, 1) for n in names}
+
+            svc = pct("cpu_s")
+            br = pct("browser_cpu_s")
             return {
                 "seconds": round(t, 1),
-                "dashboard_cpu_pct": round(100 * sum(p["dashboard_cpu_s"] for p in ph) / t, 1),
-                "browser_cpu_pct": round(100 * sum(p["browser_cpu_s"] for p in ph) / t, 1),
+                "dashboard_cpu_pct": svc.get("dashboard", 0.0),
+                "browser_cpu_pct": round(sum(br.values()), 1),
+                "browser_cpu_pct_by_process": br,
+                "services_cpu_pct": svc,
+                "page_main_thread_pct": pct("page_s"),
                 "page_fps": round(sum(p["frames"] for p in ph) / t, 1),
+                "page_kb_per_s": round(sum(p["ws_bytes"] for p in ph) / t / 1e3, 1),
                 "steps": steps,
                 "deadline_misses_per_1000_steps": round(1000 * sum(p["misses"] for p in ph) / max(steps, 1), 1),
                 "plan_ms_p99_per_phase": [round(p["plan_ms_p99"], 1) for p in ph],
@@ -174,12 +227,13 @@ def main() -> int:
         print(json.dumps({
             "bench": "dashboard", "cpu": cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(),
             "algo": a.algo, "preset": a.preset, "seconds_per_phase": a.seconds, "rounds": a.rounds,
-            "no_page": total(phases["no_page"]), "one_page": total(phases["one_page"]),
+            "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
+            **{k: total(v) for k, v in phases.items()},
         }))
         return 0
     finally:
-        if browser is not None:
-            browser.close()
+        for b in browsers:
+            b.close()
         for name in reversed(list(procs)):
             p = procs[name]
             if p.poll() is None:
