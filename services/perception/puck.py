@@ -11,6 +11,17 @@ rim centre's pixel into plate coordinates: the pixel's ray meets the plane paral
 rim's height (``camera.puck_above_plate_m``); the hit, expressed in the plate
 frame relative to the plate centre, is the puck position.
 
+Hough's circle is where the puck is, not yet exactly where its rim is: the
+strongest circular edge around it can be the puck's outline (the ring together
+with its contact shadow, or with a wall it touches), whose centre lies a few
+millimetres off the rim's. ``fit_rim`` therefore fits the rim itself: along
+rays from Hough's centre it finds the ring's inner edge (bright ball to dark
+ring, the strongest edge of the puck, touching nothing outside it) and the
+ring's outer edge, and takes the centre of the circles through them, edge
+points that disagree with a circle dropped (the crescent of a shadow, a wall).
+The ball is 38 mm of the 50 mm ring (REFERENCE.md), so the two circles are
+concentric with radii in that ratio.
+
 A circle of the right size is not yet the puck: the puck is a dark ring
 around a bright ball (the paper's ring with a Delrin ball; the sim draws the
 same), so a candidate is taken only if its centre disc is at least
@@ -78,6 +89,8 @@ class PuckDetector:
         hit = None
         if self._last_uv is not None:
             hit = self._search(frame, self._last_uv, self.perc.puck_search_px, r_lo, r_hi)
+            if hit is not None:
+                hit = self._rim(frame, hit)
             if hit is not None and not (ok(hit[0]) and self.looks_like_puck(frame, *hit)):
                 hit = None
         full = hit is None
@@ -85,6 +98,8 @@ class PuckDetector:
             self.full_searches += 1
             for coarse in self._search_full(frame, r_lo, r_hi):
                 hit = self._search(frame, coarse, int(max(r_hi, 8) * 1.5), r_lo, r_hi)
+                if hit is not None:
+                    hit = self._rim(frame, hit)
                 if hit is not None and ok(hit[0]) and self.looks_like_puck(frame, *hit):
                     break
                 hit = None
@@ -93,6 +108,12 @@ class PuckDetector:
             return None
         self._last_uv, self._last_r = hit[0], hit[1]
         return PuckPixel(hit[0], hit[1], full)
+
+    def _rim(self, frame: RectifiedView, hit: tuple[np.ndarray, float]) -> tuple[np.ndarray, float] | None:
+        rim = fit_rim(frame, *hit)
+        if rim is None:  # no ball inside a ring: a disc or a shadow of the puck's size
+            self.wrong_looking += 1
+        return rim
 
     def looks_like_puck(self, frame: RectifiedView, uv: np.ndarray, r: float) -> bool:
         """A bright centre inside a dark rim, the rim darker than what surrounds it."""
@@ -148,6 +169,114 @@ class PuckDetector:
         """Coarse candidate centres over the whole frame (half resolution), best first."""
         small = cv2.pyrDown(frame.full())
         return [np.array(c[:2], float) * 2 + 0.5 for c in self._hough(small, r_lo / 2, r_hi / 2)[:4]]
+
+
+BALL_OF_RING = 0.038 / 0.050  # the Delrin ball's diameter over the ring's (REFERENCE.md)
+_RAYS = 48
+_RHO = np.linspace(0.5, 1.3, 33)  # sample radii along each ray, in units of Hough's radius
+
+
+def _circle_fit(pts: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Least-squares circle (Kasa) through points (N, 2): centre, radius."""
+    if len(pts) < 5:
+        return None
+    A = np.column_stack([2 * pts, np.ones(len(pts))])
+    b = np.sum(pts**2, axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = sol[:2]
+    r2 = sol[2] + c @ c
+    return (c, float(np.sqrt(r2))) if r2 > 0 else None
+
+
+def _robust_circle(pts: np.ndarray, tol_px: float) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """A circle fit, refitted twice without the points farther than ``tol_px`` from it."""
+    keep = np.ones(len(pts), bool)
+    fit = None
+    for _ in range(3):
+        fit = _circle_fit(pts[keep])
+        if fit is None:
+            return None
+        d = np.abs(np.hypot(*(pts - fit[0]).T) - fit[1])
+        keep = d <= max(tol_px, 2.5 * float(np.median(d[keep])))
+    return (*fit, keep) if keep.sum() >= 5 else None
+
+
+def fit_rim(frame: RectifiedView, uv: np.ndarray, r: float) -> tuple[np.ndarray, float] | None:
+    """The rim's centre and radius near Hough's circle (``uv``, ``r``), or None where nothing fits.
+
+    Along ``_RAYS`` rays from ``uv``: the inner edge is the steepest fall (ball to ring) inside
+    0.9 r, the outer edge the first steep rise beyond it (ring to whatever surrounds the puck). The
+    centre is the inner edge circle's (the ball never touches anything), refined together with the
+    outer edge points that lie on a concentric circle of the rim's size; the radius is the rim's.
+    """
+    h, w = frame.shape
+    R = int(np.ceil(1.35 * r)) + 2
+    u0, v0 = max(int(uv[0]) - R, 0), max(int(uv[1]) - R, 0)
+    u1, v1 = min(int(uv[0]) + R + 1, w), min(int(uv[1]) + R + 1, h)
+    if u1 - u0 < 8 or v1 - v0 < 8:
+        return None
+    img = np.asarray(frame.crop(u0, v0, u1, v1), np.float32)
+    ang = np.linspace(0, 2 * np.pi, _RAYS, endpoint=False)
+    cs, sn = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    rho = _RHO[None, :] * r
+    mx = (uv[0] - u0 + rho * cs).astype(np.float32)
+    my = (uv[1] - v0 + rho * sn).astype(np.float32)
+    prof = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # (rays, samples)
+    inside = (mx >= 0) & (my >= 0) & (mx <= u1 - u0 - 1) & (my <= v1 - v0 - 1)
+    g = np.diff(prof, axis=1)  # between samples k and k+1
+    mid = 0.5 * (_RHO[1:] + _RHO[:-1])
+    step = _RHO[1] - _RHO[0]
+
+    def subsample(k: int, row: np.ndarray) -> float:
+        if 0 < k < len(row) - 1:
+            a, b, c = row[k - 1], row[k], row[k + 1]
+            den = a - 2 * b + c
+            if den != 0:
+                return mid[k] + step * float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+        return float(mid[k])
+
+    inner_band = (mid > 0.6) & (mid < 0.9)
+    inner, outer = [], []  # (ray, radius in units of r)
+    for i in range(_RAYS):
+        if not inside[i].all():
+            continue
+        gi = np.where(inner_band, g[i], 0.0)
+        k = int(np.argmin(gi))
+        fall = -gi[k]
+        if fall < 8.0:  # no ball-to-ring edge on this ray
+            continue
+        inner.append((i, subsample(k, -gi)))
+        rise = np.where(mid > mid[k] + 0.12, g[i], 0.0)
+        j = np.flatnonzero(rise >= 0.5 * fall)
+        if j.size:  # the first rise as steep as half the fall: the ring's outer edge
+            j0 = int(j[0])
+            while j0 + 1 < len(rise) and rise[j0 + 1] > rise[j0]:
+                j0 += 1
+            outer.append((i, subsample(j0, rise)))
+    if len(inner) < _RAYS // 3:
+        return None
+
+    def points(edges):
+        i, rr = np.array([e[0] for e in edges]), np.array([e[1] for e in edges])
+        return uv + (rr * r)[:, None] * np.column_stack([np.cos(ang[i]), np.sin(ang[i])])
+
+    pts_in = points(inner)
+    fit = _robust_circle(pts_in, tol_px=1.0)
+    if fit is None:
+        return None
+    c, r_in, keep = fit
+    r_rim = r_in / BALL_OF_RING
+    if outer:
+        pts_out = points(outer)
+        d = np.abs(np.hypot(*(pts_out - c).T) - r_rim)
+        on_rim = pts_out[d <= max(1.5, 0.06 * r_rim)]
+        if len(on_rim) >= _RAYS // 4:
+            # both edges give the centre (the outer points scaled onto the inner circle)
+            f2 = _circle_fit(np.concatenate([pts_in[keep], c + (on_rim - c) * BALL_OF_RING]))
+            if f2 is not None and np.hypot(*(f2[0] - c)) < 0.1 * r:
+                c = f2[0]
+            r_rim = float(np.median(np.hypot(*(on_rim - c).T)))
+    return np.asarray(c, float), float(r_rim)
 
 
 def ray_cast(uv: np.ndarray, plate: PlatePose, cam: CameraConfig, K: np.ndarray):

@@ -239,3 +239,37 @@ def test_puck_detector_passes_over_candidates_the_caller_rejects(cfg, renderer):
     got = det.detect(img, None, accept=lambda uv: np.hypot(*(uv - real)) > 100)  # "the real one is not it"
     assert got is not None and np.hypot(got.uv[0] - 150, got.uv[1] - 620) < 3
     assert det.detect(img, None, accept=lambda uv: False) is None
+
+
+def test_the_rim_is_fitted_not_the_outline_at_the_walls(cfg, renderer):
+    """Against the walls, with a shadow of the ring's own grey sticking out on one side (an outline
+    wider than the rim), the puck's centre is the rim's: within a fraction of a pixel."""
+    est = Estimator(cfg, camera_matrix(cfg))
+    rng = np.random.default_rng(3)
+    to_wall = cfg.geometry.plate_side_m * math.sqrt(3) / 2 - 0.012 - cfg.geometry.puck_radius_m
+
+    def disc(img, c, rad, grey):
+        cv2.circle(img, tuple(int(x) for x in np.round(np.asarray(c) * 16)), int(round(rad * 16)), grey, -1,
+                   cv2.LINE_AA, 4)
+
+    px_err, mm_err = [], []
+    for k in range(24):
+        a = k * math.pi / 12 + rng.uniform(-0.1, 0.1)  # every wall and corner
+        xy = to_wall / math.cos(a % (math.pi / 3) - math.pi / 6) * np.array([math.cos(a), math.sin(a)])
+        rpy = np.array([*rng.uniform(-6, 6, 2) * DEG, 0.0])
+        img = renderer.render(rpy, xy, puck_visible=False)
+        uv = renderer.puck_pixel(rpy, xy)
+        R, c = renderer.plate_pose(rpy)
+        rim = c + R @ np.array([xy[0], xy[1], cfg.camera.puck_above_plate_m])
+        r_px = cfg.geometry.puck_radius_m * cfg.camera.fx / float(renderer.R_base_cam[:, 2] @ (rim - renderer.cam_pos))
+        out = rng.uniform(0, 2 * math.pi)
+        disc(img, uv + 0.3 * r_px * np.array([math.cos(out), math.sin(out)]), r_px, 60)  # the outline's bulge
+        disc(img, uv, r_px, 48)  # the ring
+        disc(img, uv, r_px * 0.76, 200)  # the ball
+        est.puck.reset()  # each frame from the whole-frame search
+        st = est.process(img, int(k * 1e9 / FPS))
+        assert st.puck_valid, k
+        px_err.append(math.dist(est.last_puck.uv, uv))
+        mm_err.append(math.dist(st.puck_xy_m, xy) * 1e3)
+    assert max(px_err) < 0.4, px_err  # Hough's circle alone is ~1 px off here
+    assert max(mm_err) < 3.0, mm_err

@@ -79,10 +79,12 @@ def test_a_puck_sized_sticker_of_another_colour_is_not_the_puck(rig, monkeypatch
 
     taken, est = run()
     assert taken == 0 and est.puck.wrong_looking > 0
-    # the check is what refuses it: without it the same stickers are taken
-    from services.perception.puck import PuckDetector
+    # the checks are what refuse it (no ball-to-ring edge for the rim fit, the wrong contrast):
+    # without them the same stickers are taken
+    from services.perception import puck as puck_mod
 
-    monkeypatch.setattr(PuckDetector, "looks_like_puck", lambda self, frame, uv, r: True)
+    monkeypatch.setattr(puck_mod.PuckDetector, "looks_like_puck", lambda self, frame, uv, r: True)
+    monkeypatch.setattr(puck_mod, "fit_rim", lambda frame, uv, r: (uv, r))
     assert run()[0] >= 5
 
 
