@@ -1,6 +1,6 @@
 """Perception benchmark on one core: renderer cost, pipeline rate and latency, accuracy against the truth.
 
-    .venv/bin/python bench/bench_perception.py [--frames 600] [--noise 2.0] [--cpu 0] [--bus 5]
+    .venv/bin/python bench/bench_perception.py [--frames 600] [--noise 2.0] [--quad-sigma 0.8] [--cpu 0] [--bus 5]
 
 Renders a plausible run at 1280×720 (tilts wandering within ±8°, the puck
 rolling and bouncing off the walls, a few frames where it is hidden so the
@@ -8,7 +8,9 @@ whole-frame reacquisition is exercised), feeds every frame to the perception
 pipeline in this process, and prints one JSON object: render ms (p50/p99/max,
 the sim's 60 Hz budget is ~8 ms), pipeline latency per frame (frame in → State
 out, p50/p99/max), the rate that latency allows, the cost of a whole-frame
-search, and the errors against the rendered truth. OpenCV runs one thread,
+search, the cost of a re-acquisition (every ``--reacquire-every``-th frame the
+estimator forgets where the tags and the puck were, so that frame is searched
+whole, as after everything was lost), and the errors against the rendered truth. OpenCV runs one thread,
 pupil-apriltags ``nthreads`` = 1, and the process is pinned to one CPU.
 
 ``--bus S`` adds the distributed figure: a router and `softstewart perception`
@@ -39,8 +41,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=2.0, help="sensor noise, grey levels (camera.noise_std)")
     p.add_argument("--cpu", type=int, default=-1, help="pin to this CPU (-1: the first one allowed)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quad-sigma", type=float, default=None, help="perception.quad_sigma (default: the config's)")
+    p.add_argument("--reacquire-every", type=int, default=10, help="forget everything every n-th frame (0: never)")
     p.add_argument("--bus", type=float, default=0.0, help="also run the service over a router for S seconds")
+    p.add_argument("--record", default=None, metavar="NAME",
+                   help="also write the figures to docs/results/records/NAME.json")
+    argv = sys.argv[1:] if argv is None else argv
     a = p.parse_args(argv)
+    from bench import results
+
+    if a.record is not None and not results.valid_id(a.record):
+        p.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
+    machine_text = results.machine() if a.record else ""
 
     allowed = sorted(os.sched_getaffinity(0))
     cpu = allowed[0] if a.cpu < 0 else a.cpu
@@ -55,7 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     from shared.config import load_config, replace
 
     cv2.setNumThreads(1)
-    cfg = replace(load_config(), **{"camera.noise_std": a.noise, "perception.nthreads": 1})
+    over = {"camera.noise_std": a.noise, "perception.nthreads": 1}
+    if a.quad_sigma is not None:
+        over["perception.quad_sigma"] = a.quad_sigma
+    cfg = replace(load_config(), **over)
     r = Renderer(cfg, seed=a.seed)
     est = Estimator(cfg, camera_matrix(cfg))
     rng = np.random.default_rng(a.seed)
@@ -63,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
 
     rpy = np.zeros(3)
     xy, v = np.array([0.0, 0.0]), np.array([0.3, -0.2])
-    render_ms, proc_ms, full_ms, tags_ms, puck_ms = [], [], [], [], []
+    render_ms, proc_ms, full_ms, tags_ms, puck_ms, reacq_ms, reacq_cpu_ms = [], [], [], [], [], [], []
+    n_reacq = n_reacq_ok = 0
     tilt_err, yaw_err, puck_err, vel_err = [], [], [], []
     n_plate = n_puck = n_visible = 0
     frames_for_bus: list = []
@@ -81,11 +97,22 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         img = r.render(rpy, xy, puck_visible=not hidden)
         t1 = time.perf_counter()
+        reacquire = a.reacquire_every > 0 and i > 0 and i % a.reacquire_every == 0 and not hidden
+        if reacquire:
+            est.forget()
+            t1 = time.perf_counter()
         fulls = est.puck.full_searches + est.tags.full_searches
+        c1 = time.thread_time()
         s = est.process(img, int(i * 1e9 / fps))
         t2 = time.perf_counter()
+        c2 = time.thread_time()
         render_ms.append((t1 - t0) * 1e3)
-        if est.puck.full_searches + est.tags.full_searches > fulls:
+        if reacquire:
+            reacq_ms.append((t2 - t1) * 1e3)
+            reacq_cpu_ms.append((c2 - c1) * 1e3)
+            n_reacq += 1
+            n_reacq_ok += s.plate_valid and s.puck_valid
+        elif est.puck.full_searches + est.tags.full_searches > fulls:
             full_ms.append((t2 - t1) * 1e3)
         else:
             proc_ms.append((t2 - t1) * 1e3)
@@ -103,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             if np.all(np.abs(xy) < 0.13):  # away from wall bounces, where the true velocity jumps
                 vel_err.append(math.hypot(*(np.array(s.puck_vel_mps) - v)))
 
-    all_ms = np.array(proc_ms + full_ms)
+    all_ms = np.array(proc_ms + full_ms + reacq_ms)
 
     def q(x, p):
         return round(float(np.percentile(x, p)), 3) if len(x) else None
@@ -116,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         "loadavg_1min_at_end": round(os.getloadavg()[0], 2),  # other work on the machine skews the timings
         "noise_std": a.noise,
         "quad_decimate": cfg.perception.quad_decimate,
+        "search_decimate": cfg.perception.search_decimate,
+        "quad_sigma": cfg.perception.quad_sigma,
         "render_ms": {"p50": q(render_ms, 50), "p99": q(render_ms, 99), "max": round(max(render_ms), 3)},
         "latency_ms": {"p50": q(all_ms, 50), "p99": q(all_ms, 99), "max": round(float(all_ms.max()), 3)},
         "tracking_ms": {"p50": q(proc_ms, 50), "p99": q(proc_ms, 99)},
@@ -125,6 +154,21 @@ def main(argv: list[str] | None = None) -> int:
             "p50": q(full_ms, 50),
             "max": round(max(full_ms), 3) if full_ms else None,
         },
+        # the whole frame searched for both tags and the puck (everything forgotten), frame in to State out
+        "reacquisition_ms": {
+            "count": n_reacq,
+            "found_frac": round(n_reacq_ok / max(n_reacq, 1), 4),
+            "p50": q(reacq_ms, 50),
+            "p99": q(reacq_ms, 99),
+            "max": round(max(reacq_ms), 3) if reacq_ms else None,
+        },
+        # the CPU time of the same frames: what the search costs, whatever else shares the core
+        "reacquisition_cpu_ms": {
+            "p50": q(reacq_cpu_ms, 50),
+            "p99": q(reacq_cpu_ms, 99),
+            "max": round(max(reacq_cpu_ms), 3) if reacq_cpu_ms else None,
+        },
+        "reacquisition_within_frame_period": bool(reacq_ms and np.percentile(reacq_ms, 99) < 1e3 / fps),
         "fps_one_core": round(1e3 / float(all_ms.mean()), 1),
         "keeps_60hz": bool(np.percentile(all_ms, 99) < 1e3 / 60),
         "plate_valid_frac": round(n_plate / a.frames, 4),
@@ -146,6 +190,32 @@ def main(argv: list[str] | None = None) -> int:
         images = [r.render(*f) for f in frames_for_bus]
         os.sched_setaffinity(0, allowed)  # the processes of a distributed run get the machine's cores
         out["bus"] = bus_bench(a.bus, images, cfg)
+    if a.record:
+        ra, rc, lat = out["reacquisition_ms"], out["reacquisition_cpu_ms"], out["latency_ms"]
+        results.record(
+            a.record,
+            f"Perception on one core: tracking and re-acquisition (quad_sigma {cfg.perception.quad_sigma:g})",
+            results.reproducible("python bench/bench_perception.py", argv),
+            [{"columns": [["what", "Frames"], ["n", "Count"], ["p50", "p50 ms"], ["p99", "p99 ms"],
+                          ["max", "max ms"]],
+              "rows": [
+                  {"what": "every frame (wall)", "n": a.frames, **{k: lat[k] for k in ("p50", "p99", "max")}},
+                  {"what": "re-acquisition, whole frame (wall)", "n": ra["count"],
+                   **{k: ra[k] for k in ("p50", "p99", "max")}},
+                  {"what": "re-acquisition, whole frame (CPU time)", "n": ra["count"],
+                   **{k: rc[k] for k in ("p50", "p99", "max")}},
+              ]}],
+            machine_text=machine_text,
+            order=420,
+            setting=f"1280×720 rendered frames, sensor noise {a.noise:g} grey levels, quad_decimate "
+                    f"{cfg.perception.quad_decimate:g}, whole-frame search at decimation "
+                    f"{cfg.perception.search_decimate:g}; one pinned core, OpenCV and apriltag one thread; every "
+                    f"{a.reacquire_every}th frame searched whole (tags and puck forgotten). The frame period is "
+                    f"{1e3 / fps:.1f} ms; found after re-acquisition: {ra['found_frac']:.0%}. Puck error "
+                    f"{out['puck_err_mm']['mean']} mm mean, {out['puck_err_mm']['max']} mm max; tilt error "
+                    f"{out['tilt_err_deg']['mean']}° mean. Load average at the end "
+                    f"{out['loadavg_1min_at_end']} (wall figures include other work on the core).",
+        )
     print(json.dumps(out))
     return 0
 

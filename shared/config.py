@@ -303,6 +303,9 @@ class PerceptionConfig(_Section):
     """Tag and puck detection (perception)."""
 
     quad_decimate: PosFloat = 2.0
+    # the whole-frame search's decimation (its hits are then refined in a window at quad_decimate):
+    # a lost tag is found again within one frame period on one core
+    search_decimate: PosFloat = 4.0
     nthreads: PosInt = 1
     quad_sigma: NonNegFloat = 0.0  # Gaussian blur before quad detection (apriltag)
     decode_sharpening: NonNegFloat = 0.25

@@ -98,7 +98,7 @@ class Estimator:
         self.K = np.asarray(K, float)
         self.rectifier = Rectifier(self.K, dist, (self.cam.width, self.cam.height))
         self.tags = TagTracker(self.cam, self.perc, self.K)
-        self.puck = PuckDetector(self.cam, self.perc, cfg.geometry.puck_radius_m, self.K)
+        self.puck = PuckDetector(self.cam, self.perc, cfg.geometry.puck_radius_m, self.K, cfg.geometry.plate_side_m)
         self.vel = VelocityFilter(self.perc.vel_filter_hz)
         self.plausible = PlausibleCheck(cfg)
         self.last_rejection = ""
@@ -112,6 +112,13 @@ class Estimator:
         self.last_puck: PuckPixel | None = None
         self.last_stage_ms = (0.0, 0.0)  # (tags + plate pose, puck) of the last frame
         self.stats = Stats()
+
+    def forget(self) -> None:
+        """Forget where the tags and the puck were: the next frame is searched whole, as after losing both."""
+        self.tags.reset()
+        self.puck.reset()
+        self._held.clear()
+        self._base_failed = True
 
     def close(self) -> None:
         """Free the tag detector now (it is also freed when the estimator is collected)."""

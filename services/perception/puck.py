@@ -2,8 +2,11 @@
 
 ``PuckDetector`` looks for the puck's rim (a circle of known physical radius,
 so of a predictable radius in pixels once the plate's distance is known) first
-in a window around its last position; when it is not there, in the whole frame
-at half resolution, refined at full resolution around the coarse hit.
+in a window around its last position; when it is not there, over the whole
+plate as the image shows it (the whole frame while the plate is unknown) at the
+coarsest pyramid level where the rim is still ``_COARSE_MIN_R_PX`` pixels
+wide, refined at full resolution around the coarse hit: a lost puck is found
+again within the frame period on one core.
 
 Pixels are those of the ideal pinhole camera ``K``: the detector reads the
 frame through a ``RectifiedView`` (undistorted crops). ``ray_cast`` turns the
@@ -41,6 +44,7 @@ import numpy as np
 from services.perception.calibration import RectifiedView
 from services.perception.tags import PlatePose
 from shared.config import CameraConfig, PerceptionConfig
+from shared.kinematics import hexagon_vertices
 
 
 @dataclass(frozen=True)
@@ -51,8 +55,12 @@ class PuckPixel:
 
 
 class PuckDetector:
-    def __init__(self, cam: CameraConfig, perc: PerceptionConfig, puck_radius_m: float, K: np.ndarray):
+    def __init__(
+        self, cam: CameraConfig, perc: PerceptionConfig, puck_radius_m: float, K: np.ndarray,
+        plate_side_m: float = 0.24,
+    ):
         self.cam, self.perc = cam, perc
+        self.plate_side_m = plate_side_m
         self.puck_radius_m = puck_radius_m
         self.K = np.asarray(K, float)
         self._last_uv: np.ndarray | None = None
@@ -96,7 +104,7 @@ class PuckDetector:
         full = hit is None
         if full:
             self.full_searches += 1
-            for coarse in self._search_full(frame, r_lo, r_hi):
+            for coarse in self._search_full(frame, r_lo, r_hi, plate):
                 hit = self._search(frame, coarse, int(max(r_hi, 8) * 1.5), r_lo, r_hi)
                 if hit is not None:
                     hit = self._rim(frame, hit)
@@ -165,11 +173,38 @@ class PuckDetector:
         c = min(cands[:3], key=lambda c: np.hypot(c[0] + u0 - centre[0], c[1] + v0 - centre[1]))
         return np.array([c[0] + u0, c[1] + v0], float), float(c[2])
 
-    def _search_full(self, frame: RectifiedView, r_lo: float, r_hi: float) -> list[np.ndarray]:
-        """Coarse candidate centres over the whole frame (half resolution), best first."""
-        small = cv2.pyrDown(frame.full())
-        return [np.array(c[:2], float) * 2 + 0.5 for c in self._hough(small, r_lo / 2, r_hi / 2)[:4]]
+    def _search_full(
+        self, frame: RectifiedView, r_lo: float, r_hi: float, plate: PlatePose | None = None
+    ) -> list[np.ndarray]:
+        """Coarse candidate centres over the plate (or the whole frame), best first."""
+        h, w = frame.shape
+        u0, v0, u1, v1 = 0, 0, w, h
+        if plate is not None:
+            u0, v0, u1, v1 = self._plate_box(plate, w, h)
+            if u1 - u0 < 2 * r_lo or v1 - v0 < 2 * r_lo:
+                return []
+        img = frame.crop(u0, v0, u1, v1) if plate is not None else frame.full()
+        level = 0
+        while r_lo / 2 ** (level + 1) >= _COARSE_MIN_R_PX:
+            img = cv2.pyrDown(img)
+            level += 1
+        k = 2**level
+        return [
+            np.array(c[:2], float) * k + (k - 1) / 2 + (u0, v0) for c in self._hough(img, r_lo / k, r_hi / k)[:4]
+        ]
 
+    def _plate_box(self, plate: PlatePose, w: int, h: int) -> tuple[int, int, int, int]:
+        """The image box around the plate's hexagon at the rim's height (with a rim's margin)."""
+        pts = np.column_stack([hexagon_vertices(self.plate_side_m), np.full(6, self.cam.puck_above_plate_m)])
+        p = pts @ plate.R_cam_plate.T + plate.centre_cam_m
+        uv = (p @ self.K.T)[:, :2] / np.maximum(p[:, 2:3], 1e-3)
+        m = 4
+        u0, v0 = np.floor(uv.min(axis=0)).astype(int) - m
+        u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + m
+        return max(int(u0), 0), max(int(v0), 0), min(int(u1), w), min(int(v1), h)
+
+
+_COARSE_MIN_R_PX = 8.0  # HOUGH_GRADIENT_ALT still finds a circle this small at a coarse level
 
 BALL_OF_RING = 0.038 / 0.050  # the Delrin ball's diameter over the ring's (REFERENCE.md)
 _RAYS = 48

@@ -3,7 +3,11 @@
 ``TagTracker`` finds the two tag36h11 tags with pupil-apriltags. Once a tag has
 been seen it is searched first in a small region of interest around its last
 corners (a crop with shifted principal point), which costs a fraction of a
-full-frame search; a tag not found there is searched in the whole frame.
+full-frame search; a tag not found there is searched in the whole frame, at a
+coarser decimation (``perception.search_decimate``: quads of a tag ~90 px wide
+are still found at a quarter of the resolution, in a fraction of the time), and
+each hit is then measured again in its own window at ``quad_decimate``, so a
+pose never comes from the coarse corners.
 
 Tags are decoded by pupil-apriltags; each pose is solved from the four
 corners (``square_pose``: OpenCV's IPPE for squares, the calibrated pinhole
@@ -62,14 +66,14 @@ def plate_pose(top: TagPose, base: TagPose, cam: CameraConfig) -> PlatePose:
     return PlatePose(R_cam_plate, centre, R_base_plate, euler_from_rotation(R_base_plate))
 
 
-def make_detector(perc: PerceptionConfig):
+def make_detector(perc: PerceptionConfig, decimate: float | None = None):
     """A pupil-apriltags tag36h11 Detector with the configured settings (free it with ``destroy_detector``)."""
     from pupil_apriltags import Detector
 
     return Detector(
         families="tag36h11",
         nthreads=perc.nthreads,
-        quad_decimate=perc.quad_decimate,
+        quad_decimate=perc.quad_decimate if decimate is None else decimate,
         quad_sigma=perc.quad_sigma,
         refine_edges=1,
         decode_sharpening=perc.decode_sharpening,
@@ -124,8 +128,10 @@ class TagTracker:
         if len(self.sizes) != 2:
             raise ValueError("camera.top_tag_id and camera.base_tag_id must differ")
         self._det = make_detector(perc)
-        # runs when the tracker is collected, or at interpreter exit before module teardown
+        self._coarse = make_detector(perc, perc.search_decimate)  # the whole-frame search
+        # run when the tracker is collected, or at interpreter exit before module teardown
         self._finalizer = weakref.finalize(self, destroy_detector, self._det)
+        self._finalizer_coarse = weakref.finalize(self, destroy_detector, self._coarse)
         self._last: dict[int, np.ndarray] = {}  # tag id → last corners (full-frame px)
         self.full_searches = 0
         self.roi_searches = 0
@@ -135,6 +141,7 @@ class TagTracker:
 
     def close(self) -> None:
         self._finalizer()
+        self._finalizer_coarse()
 
     def detect(self, frame: RectifiedView | np.ndarray, ids: set[int] | None = None) -> dict[int, TagPose]:
         """Poses of the configured tags (or of ``ids`` among them) in the frame, by id.
@@ -145,31 +152,42 @@ class TagTracker:
             frame = RectifiedView(frame, None)
         wanted = set(self.sizes) if ids is None else set(ids) & set(self.sizes)
         found: dict[int, TagPose] = {}
-        h, w = frame.shape
         for tag_id in wanted & set(self._last):
-            corners = self._last[tag_id]
-            m = self.perc.tag_roi_margin_px
-            u0, v0 = np.floor(corners.min(axis=0)).astype(int) - m
-            u1, v1 = np.ceil(corners.max(axis=0)).astype(int) + m
-            u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
-            if u1 - u0 < 16 or v1 - v0 < 16:
-                continue
-            self.roi_searches += 1
-            for p in self._run(frame.crop(u0, v0, u1, v1), (u0, v0)):
-                if p.tag_id == tag_id:
-                    found[tag_id] = p
+            p = self._window(frame, tag_id, self._last[tag_id])
+            if p is not None:
+                found[tag_id] = p
         missing = wanted - set(found)
         if missing:
             self.full_searches += 1
-            for p in self._run(frame.full(), (0, 0)):
-                if p.tag_id in missing and p.tag_id not in found:
-                    found[p.tag_id] = p
+            coarse = {}
+            for d in self._coarse.detect(np.ascontiguousarray(frame.full())):
+                if d.tag_id in missing and d.hamming <= self.perc.max_hamming:
+                    coarse.setdefault(int(d.tag_id), np.asarray(d.corners, float))
+            for tag_id, corners in coarse.items():  # measured again at full detail in its window
+                p = self._window(frame, tag_id, corners)
+                if p is not None:
+                    found[tag_id] = p
         for tag_id in wanted:
             if tag_id in found:
                 self._last[tag_id] = found[tag_id].corners_px
             else:
                 self._last.pop(tag_id, None)
         return found
+
+    def _window(self, frame: RectifiedView, tag_id: int, corners: np.ndarray) -> TagPose | None:
+        """The tag searched in a window around ``corners`` (full-frame pixels), or None."""
+        h, w = frame.shape
+        m = self.perc.tag_roi_margin_px
+        u0, v0 = np.floor(corners.min(axis=0)).astype(int) - m
+        u1, v1 = np.ceil(corners.max(axis=0)).astype(int) + m
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
+        if u1 - u0 < 16 or v1 - v0 < 16:
+            return None
+        self.roi_searches += 1
+        for p in self._run(frame.crop(u0, v0, u1, v1), (u0, v0)):
+            if p.tag_id == tag_id:
+                return p
+        return None
 
     def _run(self, img: np.ndarray, offset: tuple[int, int]) -> list[TagPose]:
         du, dv = offset

@@ -198,7 +198,8 @@ def test_base_tag_is_remeasured_every_nth_frame_and_its_loss_still_counts(cfg, r
     for i in range(3 * n):
         assert est.process(img, i * frame_ns).plate_valid
     assert est.tags.full_searches == 1  # the first frame found both
-    assert est.tags.roi_searches == (3 * n - 1) + (3 - 1)  # top every frame after the first, base every n-th
+    # top every frame after the first, base every n-th, and the first frame's two hits measured in their windows
+    assert est.tags.roi_searches == (3 * n - 1) + (3 - 1) + 2
     bx, by = cfg.camera.base_tag_xy_m
     u, v = renderer.project(np.array([bx, by, 0.0]))
     covered = img.copy()
