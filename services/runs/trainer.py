@@ -21,6 +21,14 @@ crash or Ctrl-C at any moment leaves at least one complete checkpoint.
 optimiser, replay buffer), schedule position, env state (pickled; the sim's RNG
 included) and the metrics log (cut back to the checkpoint, so no step is
 logged twice).
+
+A disk that refuses a write (full, over quota, failing: ``rundir.is_disk_error``)
+pauses the run, as the bus run pauses: the step whose row or checkpoint could
+not be written waits, a message on the progress stream says what and why, the
+write is tried again every ``disk_retry_s`` and the run continues when it
+succeeds, nothing lost or written twice (``JsonlWriter`` cuts a refused line
+back off). Ctrl-C meanwhile stops it with the last complete checkpoint kept.
+A fresh run on a full disk is refused at once.
 """
 
 from __future__ import annotations
@@ -51,6 +59,9 @@ class TrainError(Exception):
 
 class Interrupted(Exception):
     """Ctrl-C / SIGTERM: the run stopped cleanly after writing a checkpoint."""
+
+
+DISK_RETRY_S = 5.0  # a paused run's writes are tried again this often: space freed by hand comes back in seconds
 
 
 # -- run directory ------------------------------------------------------------------------------
@@ -192,6 +203,7 @@ class Trainer:
         progress: TextIO | None = sys.stderr,
         env_factory: Callable[[Config], Any] = _default_env,
         agent_factory: Callable[[Config], Any] = _default_agent,
+        disk_retry_s: float = DISK_RETRY_S,
     ):
         self.cfg = cfg
         self.run_dir = Path(run_dir)
@@ -216,6 +228,47 @@ class Trainer:
         self.setpoint: tuple[float, float] = (0.0, 0.0)
         self._metrics: rundir.JsonlWriter | None = None
         self._metrics_bytes = 0
+        self.disk_retry_s = disk_retry_s
+        self.disk_pauses = 0  # times the run waited for the disk
+        self.disk_wait_s = 0.0  # and for how long in all
+
+    # -- a disk that refuses writes -----------------------------------------------------------
+    def _say(self, text: str) -> None:
+        if self.progress_stream is not None:
+            self.progress_stream.write(("\n" if getattr(self.progress_stream, "isatty", lambda: False)() else "")
+                                       + text + "\n")
+            self.progress_stream.flush()
+
+    def _written(self, what: str, write: Callable[[], Any], stop: _StopFlag | None = None) -> Any:
+        """``write()``, waited for while the disk refuses it (the run pauses); any other error raises."""
+        t_pause = None
+        while True:
+            try:
+                out = write()
+            except OSError as e:
+                if not rundir.is_disk_error(e):
+                    raise
+                if t_pause is None:
+                    t_pause = time.monotonic()
+                    self.disk_pauses += 1
+                    self._say(
+                        f"[train] paused at step {self.step}: {what} cannot be written ({e.strerror or e}"
+                        f"{': ' + str(e.filename) if e.filename else ''}); the run continues when there is "
+                        f"space (tried again every {self.disk_retry_s:g} s; Ctrl-C stops it, keeping the last "
+                        "complete checkpoint)"
+                    )
+                if stop is not None and stop.set:
+                    raise Interrupted(
+                        f"interrupted at step {self.step} while the disk was full; the last complete checkpoint "
+                        "is kept, --resume continues from it"
+                    ) from None
+                time.sleep(self.disk_retry_s)
+                continue
+            if t_pause is not None:
+                waited = time.monotonic() - t_pause
+                self.disk_wait_s += waited
+                self._say(f"[train] space again after {waited:.1f} s: {what} written, the run continues")
+            return out
 
     # -- set-up -----------------------------------------------------------------------------
     def _start_fresh(self) -> None:
@@ -223,8 +276,14 @@ class Trainer:
         self.env = self.env_factory(self.cfg)
         self.agent = self.agent_factory(self.cfg)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write(self.run_dir / rundir.CONFIG, to_toml(self.cfg))
-        atomic_write(self.run_dir / rundir.METRICS, b"")
+        try:
+            atomic_write(self.run_dir / rundir.CONFIG, to_toml(self.cfg))
+            atomic_write(self.run_dir / rundir.METRICS, b"")
+        except OSError as e:
+            if not rundir.is_disk_error(e):
+                raise
+            raise TrainError(f"{self.run_dir}: the run cannot start, its files cannot be written "
+                             f"({e.strerror or e}); free some space and start it again") from None
         self._metrics_bytes = 0
         obs, info = self.env.reset(seed=self.cfg.sim.seed)
         self.obs = _check_obs(obs, "reset")
@@ -288,7 +347,7 @@ class Trainer:
         # the log continues exactly where the checkpoint left it (cut when the writer opens it)
         self._metrics_bytes = int(st["metrics_bytes"])
         # the config.toml now records the extended length
-        atomic_write(self.run_dir / rundir.CONFIG, to_toml(self.cfg))
+        self._written("config.toml", lambda: atomic_write(self.run_dir / rundir.CONFIG, to_toml(self.cfg)))
 
     # -- checkpoints ------------------------------------------------------------------------
     def checkpoint(self) -> Path:
@@ -329,12 +388,17 @@ class Trainer:
         prog = _Progress(self.progress_stream, total, f"[train {cfg.learner.algo}/{cfg.task.name}]")
         t_start = time.perf_counter()
         wall_before = self.train_wall_s
+        wait_before = self.disk_wait_s
+
+        def wall() -> float:  # training time, without the time paused for the disk
+            return wall_before + time.perf_counter() - t_start - (self.disk_wait_s - wait_before)
+
         self._metrics = rundir.JsonlWriter(self.run_dir / rundir.METRICS, truncate_to=self._metrics_bytes)
         try:
             while self.step < total:
                 if stop is not None and stop.set:
-                    self.train_wall_s = wall_before + time.perf_counter() - t_start
-                    self.checkpoint()
+                    self.train_wall_s = wall()
+                    self._written("a checkpoint", self.checkpoint, stop)
                     raise Interrupted(
                         f"interrupted at step {self.step}; checkpoint written, --resume continues"
                     )
@@ -385,19 +449,19 @@ class Trainer:
                     line["losses"] = {k: round(float(v), 6) for k, v in losses.items()}
                 if plan.fault is not None:
                     line["fault"] = plan.fault
-                self._metrics.write(line)
+                self._written("the metrics log", lambda: self._metrics.write(line), stop)
                 self.step = step + 1
                 prog(self.step, float(np.mean(rewards)))
                 if self.step % every == 0 and self.step < total:
-                    self.train_wall_s = wall_before + time.perf_counter() - t_start
-                    self.checkpoint()
-            self.train_wall_s = wall_before + time.perf_counter() - t_start
+                    self.train_wall_s = wall()
+                    self._written("a checkpoint", self.checkpoint, stop)
+            self.train_wall_s = wall()
             if (
                 self.resumed_from is None
                 or self.step > self.resumed_from
                 or not checkpoint_dirs(self.run_dir)
             ):
-                self.checkpoint()
+                self._written("a checkpoint", self.checkpoint, stop)
             prog(self.step, float(np.mean(rewards)) if rewards else 0.0, force=True)
         finally:
             prog.close()
@@ -461,7 +525,7 @@ class Trainer:
             "skip_steps": [s.skip_steps for s in segs],
             "released": [s.release_xy_m is not None for s in segs],
         }
-        rundir.write_eval(self.run_dir, result, traj)
+        self._written("the evaluation", lambda: rundir.write_eval(self.run_dir, result, traj), stop)
         return result
 
     # -- the whole run ----------------------------------------------------------------------
@@ -504,7 +568,9 @@ class Trainer:
             "wall_s": t2 - t0,
             "resumed_from": self.resumed_from,
             "fault": self.cfg.supervisor.fault_kind if self.fault_injected else None,
+            "disk_pauses": self.disk_pauses,
+            "disk_wait_s": round(self.disk_wait_s, 3),
             "run_dir": str(self.run_dir),
         }
-        rundir.write_json(self.run_dir / rundir.SUMMARY, summary)
+        self._written("summary.json", lambda: rundir.write_json(self.run_dir / rundir.SUMMARY, summary))
         return summary
