@@ -40,6 +40,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -449,7 +450,7 @@ class Trainer:
                     line["losses"] = {k: round(float(v), 6) for k, v in losses.items()}
                 if plan.fault is not None:
                     line["fault"] = plan.fault
-                self._written("the metrics log", lambda: self._metrics.write(line), stop)
+                self._written("the metrics log", partial(self._metrics.write, line), stop)
                 self.step = step + 1
                 prog(self.step, float(np.mean(rewards)))
                 if self.step % every == 0 and self.step < total:
