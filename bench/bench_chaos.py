@@ -1,28 +1,44 @@
 """Chaos on the whole stack: kill each service mid-run, fuzz every topic, and see what survives.
 
-    .venv/bin/python bench/bench_chaos.py [--fuzz 2000] [--services actuation,learner,perception,supervisor]
+    .venv/bin/python bench/bench_chaos.py [--fuzz-count 2000] [--fuzz-rounds 2] [--soak-s 300]
+                                          [--services router,sim,perception,actuation,supervisor,learner,launcher]
 
 Starts a router, ``sim serve`` (rendering frames), perception, actuation, supervisor and the
 learner (the PID baseline, so that no learning time is measured) as processes, starts a run, and
-then, for each service in turn and for SIGKILL and SIGTERM:
+then, for each service in turn and for SIGKILL and SIGTERM, with a forger publishing Commands for
+the run under an identity of its own all the while (a distinctive action, so its rows are found):
 
 * kills it while the run trains and measures the **time to a safe plate**: for actuation, whether
   all six servos report their bus watchdog fired 200 ms after the kill (read once over the servo
   link with dynamixel-sdk, as any packet feeds the watchdog: they stopped by themselves); for the others, until actuation's telemetry says it holds the
   plate level (commands stopped or state went invalid), or the run pauses (supervisor: the
   learner holds once the Schedule goes stale, and actuation levels);
-* restarts it (the learner with ``--resume``, the supervisor with ``run start --resume``) and
-  measures the **time to resume** (the run's step count advancing again).
+* restarts it (the learner with ``--resume``, the supervisor with ``run start --resume``, the router
+  on the same endpoint) and measures the **time to resume** (the run's step count advancing again);
+* reads the run's ``transitions.jsonl`` around the kill: **steps lost** (gaps in its step numbers),
+  **steps duplicated** (a step number twice) and **forged steps accepted** (rows with the forger's
+  action).
 
-Then it fuzzes every topic a service subscribes to with ``--fuzz`` malformed payloads (random
+The router's death leaves nothing to watch the plate through: its time to a safe plate is left
+out (null), the safety there is actuation's own command watchdog (tests/integration). The sim's
+death is the rig's: nothing is left to be made safe, only resumed. The launcher (``just up``) is
+tried on a stack of its own: SIGTERM stops its services (actuation turns the torque off on its way
+out: the time to a safe plate is the time until actuation has exited), and ``up`` again continues
+the run; SIGKILL leaves its services running on (the plate never unsafe), and ``down`` then ``up``
+continues the run.
+
+First it fuzzes every topic a service subscribes to with ``--fuzz-count`` malformed payloads (random
 bytes, truncated and wrong-type encodings) and ``--fuzz`` decodable-but-hostile ones (NaN and
 huge values, forged run ids and identities, replayed sequence numbers), and reports the
 **forged steps accepted** (steps the supervisor counted beyond the learner's own commands),
 commands actuation refused, whether every service is still alive, and every service's RSS before
-and after. Operator channels (``fault``, ``release``) get malformed payloads only: a decodable
-fault is an order, and who may give it is the router's access control (issue "Ready for the
-real rig"). Prints one JSON object. The 100,000-payload fuzz and the hour's soak of the issue
-are this script with ``--fuzz 100000`` and ``--soak-s 3600``.
+and after, ``--fuzz-rounds`` times in a row: memory that grows in the first round only is a
+high-water mark (allocator arenas, queues at their bound), memory that grows every round a leak.
+Operator channels (``fault``, ``release``) get malformed payloads only: a decodable fault is an
+order, and who may give it is the router's access control (issue "Ready for the real rig").
+``--soak-s`` then runs the stack that long and reports every service's RSS growth. Prints one JSON
+object whose ``table`` has a row per service and signal. The 100,000-payload fuzz and the hour's
+soak of the issue are this script with ``--fuzz-count 100000`` and ``--soak-s 3600``.
 """
 
 from __future__ import annotations
@@ -232,37 +248,122 @@ def watchdogs_fired(link: Path) -> bool:
         port.closePort()
 
 
-def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
-    """Kill ``name`` with ``sig`` mid-run: time to a safe plate, time to resume."""
-    st0 = wait(lambda: (x := status(session)) and x.get("state") == "train" and x, 60)
-    if not st0:
-        return {"error": "the run was not training before the kill"}
-    t_kill = time.monotonic()
-    stack.procs[name].send_signal(sig)
-    try:
-        stack.procs[name].wait(15)
-    except subprocess.TimeoutExpired:
-        stack.procs[name].kill()
-    out: dict = {"service": name, "signal": signal.Signals(sig).name}
-    if name == "actuation":
-        # any packet to a servo feeds its watchdog, so look once, at the issue's 200 ms mark
-        time.sleep(max(0.0, SAFE_WITHIN_S - (time.monotonic() - t_kill)))
-        out["servos_stopped_by_watchdog_within_s"] = SAFE_WITHIN_S if watchdogs_fired(stack.link) else None
-    else:
-        safe = wait(lambda: (m := tel.latest(max_age_s=0.3)) is not None and m.holding_level, 5)
-        out["time_to_safe_plate_s"] = round(time.monotonic() - t_kill, 3) if safe else None
-    step_dead = status(session).get("step") if name != "supervisor" else st0["step"]
-    stack.service(name, resume=True)
-    if name == "supervisor":
-        def resumed():
+FORGED_ACTION = (0.123457, -0.654321)  # no controller writes exactly this: the forger's rows are found by it
+
+
+def steps_lost_and_duplicated(steps: list[int]) -> tuple[int, int]:
+    """Gaps (step numbers missing between the first and the last) and repeats in a run's step numbers."""
+    if not steps:
+        return 0, 0
+    uniq = sorted(set(steps))
+    return uniq[-1] - uniq[0] + 1 - len(uniq), len(steps) - len(uniq)
+
+
+def transitions(stack: "Stack", run_id: str = "chaos") -> list[dict]:
+    from shared.rundir import read_jsonl
+
+    path = stack.runs / run_id / "transitions.jsonl"
+    return read_jsonl(path) if path.exists() else []
+
+
+def integrity(rows: list[dict], from_step: int) -> dict:
+    """Steps lost and duplicated, and forged rows accepted, among the rows from ``from_step`` on."""
+    mine = [r for r in rows if int(r.get("step", -1)) >= from_step]
+    lost, dup = steps_lost_and_duplicated([int(r["step"]) for r in mine])
+    forged = sum(1 for r in mine if tuple(round(float(v), 6) for v in r.get("action", ())) == FORGED_ACTION)
+    return {"steps_lost": lost, "steps_duplicated": dup, "forged_steps_accepted": forged,
+            "rows_checked": len(mine)}
+
+
+class Forger:
+    """Publishes Commands for the run at ``hz`` under an identity of its own (a thread of this script)."""
+
+    def __init__(self, session, run_id: str, hz: float = 20.0):
+        import threading
+
+        from shared.topics import topic as tp
+
+        self.key = tp("command").key("sim")
+        self.session, self.run_id, self.period = session, run_id, 1.0 / hz
+        self.sent = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._loop, daemon=True)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join(5)
+
+    def _loop(self) -> None:
+        seq = 1
+        while not self._stop.wait(self.period):
+            m = s.Command(seq=seq, action=FORGED_ACTION, source="learner", run_id=self.run_id, sender="forger",
+                          state_seq=seq, state_capture_ns=time.time_ns())
             try:
-                rep = rpc(session, {"op": "start", "resume": True, "run_id": "chaos"})
-                return rep.get("ok")
+                self.session.put(self.key, msgspec.msgpack.encode(m))
+                self.sent += 1
             except Exception:
-                return False
-        wait(resumed, 60, poll_s=0.5)
-    back = wait(lambda: (x := status(session)).get("step", -1) > (step_dead or 0) + 3 and x, 120, poll_s=0.1)
-    out["time_to_resume_s"] = round(time.monotonic() - t_kill, 3) if back else None
+                pass  # the router is down: the forger goes on when it is back
+            seq += 1
+
+
+def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
+    """Kill ``name`` with ``sig`` mid-run, a forger publishing all the while: time to a safe plate, time to
+    resume, and the run's records around it (steps lost, duplicated, forged)."""
+    st0 = wait(lambda: (x := status(session)) and x.get("state") == "train" and x, 90)
+    if not st0:
+        return {"service": name, "signal": signal.Signals(sig).name, "error": "the run was not training"}
+    from_step = int(st0["step"])
+    out: dict = {"service": name, "signal": signal.Signals(sig).name}
+    with Forger(session, "chaos") as forger:
+        time.sleep(1.0)  # the forger at work on a healthy run first
+        t_kill = time.monotonic()
+        stack.procs[name].send_signal(sig)
+        try:
+            stack.procs[name].wait(15)
+        except subprocess.TimeoutExpired:
+            stack.procs[name].kill()
+            stack.procs[name].wait(5)
+        if name == "actuation":
+            # any packet to a servo feeds its watchdog, so look once, at the issue's 200 ms mark
+            time.sleep(max(0.0, SAFE_WITHIN_S - (time.monotonic() - t_kill)))
+            out["servos_stopped_by_watchdog_within_s"] = SAFE_WITHIN_S if watchdogs_fired(stack.link) else None
+            out["time_to_safe_plate_s"] = SAFE_WITHIN_S if out["servos_stopped_by_watchdog_within_s"] else None
+        elif name == "router":
+            out["time_to_safe_plate_s"] = None  # nothing to watch it through: actuation's command watchdog
+        elif name == "sim":
+            out["time_to_safe_plate_s"] = None  # the sim is the rig: no plate left to make safe
+        else:
+            safe = wait(lambda: (m := tel.latest(max_age_s=0.3)) is not None and m.holding_level, 5)
+            out["time_to_safe_plate_s"] = round(time.monotonic() - t_kill, 3) if safe else None
+        step_dead = status(session).get("step") if name not in ("supervisor", "router") else None
+        step_dead = int(step_dead if step_dead is not None else st0["step"])
+        stack.service(name, resume=True)
+        # what died with it is started again, as `just up`'s restart policy does (actuation exits when its
+        # servo bus goes with the sim; the learner is restarted with --resume)
+        time.sleep(0.5)
+        again = [n for n, p in stack.procs.items() if n != name and p.poll() is not None]
+        for n in again:
+            stack.service(n, resume=True)
+        if again:
+            out["restarted_too"] = again
+        if name == "supervisor":
+            def resumed():
+                try:
+                    return rpc(session, {"op": "start", "resume": True, "run_id": "chaos"}).get("ok")
+                except Exception:
+                    return False
+            wait(resumed, 60, poll_s=0.5)
+        back = wait(lambda: (x := status(session)).get("step", -1) > step_dead + 3 and x, 120, poll_s=0.1)
+        out["time_to_resume_s"] = round(time.monotonic() - t_kill, 3) if back else None
+        # a few seconds more of the forger on the resumed run, then what the records hold
+        wait(lambda: status(session).get("step", -1) > step_dead + 40, 30, poll_s=0.2)
+        out["forger_commands"] = forger.sent
+    time.sleep(1.0)
+    out.update(integrity(transitions(stack), from_step))
     return out
 
 
@@ -315,10 +416,141 @@ def fuzz_trial(stack: Stack, session, n: int, seed: int = 0) -> dict:
     }
 
 
+def _pids_alive(pids) -> bool:
+    for pid in pids:
+        try:
+            os.kill(int(pid), 0)
+            return True
+        except (OSError, ValueError):
+            pass
+    return False
+
+
+def launcher_trials(tmp: Path, signals: list[int]) -> list[dict]:
+    """``just up`` on a stack of its own: kill the launcher, bring the run back, read its records."""
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    runs = tmp / "up-runs"
+    args = [sys.executable, "-m", "services.launcher", "algo=pd", "preset=center", "dashboard=0",
+            f"runs={runs}", f"listen={ep}"]
+    log = open(tmp / "launcher.log", "ab")
+    pidfile = runs / ".up" / "up.pid"
+    procs: list[subprocess.Popen] = []
+    children: set[int] = set()
+
+    def up() -> subprocess.Popen:
+        p = subprocess.Popen(args, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        procs.append(p)
+        return p
+
+    def read_children() -> dict[str, int]:
+        try:
+            c = json.loads(pidfile.read_text()).get("children") or {}
+        except (OSError, ValueError):
+            return {}
+        children.update(int(v) for v in c.values())
+        return {k: int(v) for k, v in c.items()}
+
+    from shared.bus import open_session
+
+    def trial(session, launcher: subprocess.Popen, sig: int) -> tuple[dict, subprocess.Popen]:
+        row: dict = {"service": "launcher", "signal": signal.Signals(sig).name}
+        st0 = wait(lambda: (x := status(session)) and x.get("state") == "train" and x.get("step", 0) > 20 and x,
+                   240, poll_s=0.5)
+        if not st0:
+            row["error"] = "the launcher's run was not training"
+            return row, launcher
+        run_id, from_step = st0["run_id"], int(st0["step"])
+        kids = read_children()
+        t_kill = time.monotonic()
+        launcher.send_signal(sig)
+        if sig == signal.SIGTERM:
+            act = [kids["actuation"]] if "actuation" in kids else []
+            gone = wait(lambda: not _pids_alive(act), 60, poll_s=0.02)
+            row["time_to_safe_plate_s"] = round(time.monotonic() - t_kill, 3) if gone and act else None
+            launcher.wait(60)
+        else:
+            launcher.wait(10)
+            # its services run on, the run with them: the plate is never left unsafe
+            row["time_to_safe_plate_s"] = 0.0
+            row["services_ran_on"] = _pids_alive(kids.values())
+            subprocess.run([sys.executable, "-m", "services.launcher", "down", f"runs={runs}"], cwd=REPO,
+                           stdout=log, stderr=subprocess.STDOUT, timeout=90)
+            wait(lambda: not _pids_alive(kids.values()), 60, poll_s=0.1)
+        launcher = up()
+        back = wait(lambda: (x := status(session)).get("run_id") == run_id and x.get("state") == "train"
+                    and x.get("step", -1) > from_step + 3, 240, poll_s=0.2)
+        row["time_to_resume_s"] = round(time.monotonic() - t_kill, 3) if back else None
+        wait(lambda: status(session).get("step", -1) > from_step + 40, 60, poll_s=0.2)
+        from shared.rundir import read_jsonl
+
+        path = runs / run_id / "transitions.jsonl"
+        row.update(integrity(read_jsonl(path) if path.exists() else [], from_step))
+        return row, launcher
+
+    out = []
+    try:
+        launcher = up()
+        with open_session(connect=[ep]) as session:
+            for sig in signals:
+                row, launcher = trial(session, launcher, sig)
+                out.append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
+                if "error" in row:
+                    break
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(60)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+        read_children()
+        for pid in children:  # anything an up left running (after a SIGKILL of it): ours, by its pid
+            if _pids_alive([pid]):
+                _kill(pid)
+        log.close()
+    return out
+
+
+def _kill(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except OSError:
+        pass
+
+
+TABLE_KEYS = ("service", "signal", "time_to_safe_plate_s", "time_to_resume_s", "steps_lost", "steps_duplicated",
+              "forged_steps_accepted")
+
+
+def table(kills: list[dict], fuzz_rounds: list[dict], soak: dict | None) -> list[dict]:
+    """One row per service and signal; RSS growth from the last fuzz round (and the soak, if any)."""
+    rows = []
+    last = fuzz_rounds[-1] if fuzz_rounds else {}
+    for k in kills:
+        row = {key: k.get(key) for key in TABLE_KEYS}
+        name = k.get("service")
+        r0, r1 = last.get("rss_mib_before", {}), last.get("rss_mib_after", {})
+        row["rss_growth_pct_last_fuzz_round"] = (round(100 * (r1[name] - r0[name]) / r0[name], 2)
+                                                 if name in r0 and name in r1 else None)
+        if soak:
+            row["rss_growth_pct_soak"] = soak["rss_growth_pct"].get(name)
+        if "error" in k:
+            row["error"] = k["error"]
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--fuzz", type=int, default=2000, help="malformed and hostile payloads per topic (each)")
-    ap.add_argument("--services", default="actuation,learner,perception,supervisor")
+    ap.add_argument("--fuzz-count", "--fuzz", dest="fuzz", type=int, default=2000,
+                    help="malformed and hostile payloads per topic (each), per round")
+    ap.add_argument("--fuzz-rounds", type=int, default=2, help="fuzz this many times in a row (leak or high-water)")
+    ap.add_argument("--services", default="router,sim,perception,actuation,supervisor,learner,launcher")
     ap.add_argument("--signals", default="KILL,TERM")
     ap.add_argument("--soak-s", type=float, default=0.0, help="then run this long and report RSS growth")
     a = ap.parse_args(argv)
@@ -326,8 +558,12 @@ def main(argv: list[str] | None = None) -> int:
 
     # a SIGTERM to the bench stops its services too (SystemExit runs the finally below)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    names = [n for n in a.services.split(",") if n]
+    sigs = [getattr(signal, f"SIG{x}") for x in a.signals.split(",") if x]
 
-    result: dict = {"bench": "chaos", "cpu": os.cpu_count(), "fuzz_per_topic": a.fuzz, "kills": [], "fuzz": None}
+    result: dict = {"bench": "chaos", "cpu": os.cpu_count(), "fuzz_per_topic": a.fuzz, "kills": [],
+                    "fuzz_rounds": [], "soak": None}
+    t_bench = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="softstewart-chaos-") as tmp:
         stack = Stack(Path(tmp))
         try:
@@ -347,21 +583,36 @@ def main(argv: list[str] | None = None) -> int:
                 if not rep.get("ok"):
                     raise RuntimeError(f"run start failed: {rep}")
                 wait(lambda: status(session).get("step", 0) > 20, 120, poll_s=0.5)
-                result["fuzz"] = fuzz_trial(stack, session, a.fuzz)  # first: on a healthy, training run
-                print(json.dumps(result["fuzz"]), file=sys.stderr, flush=True)
-                for name in a.services.split(","):
-                    for sig in a.signals.split(","):
-                        result["kills"].append(kill_trial(stack, session, tel, name, getattr(signal, f"SIG{sig}")))
+                for k in range(a.fuzz_rounds if a.fuzz > 0 else 0):  # first: on a healthy, training run
+                    t0 = time.monotonic()
+                    r = fuzz_trial(stack, session, a.fuzz, seed=k)
+                    r["seconds"] = round(time.monotonic() - t0, 1)
+                    result["fuzz_rounds"].append(r)
+                    print(json.dumps(r), file=sys.stderr, flush=True)
+                for name in names:
+                    if name == "launcher":
+                        continue
+                    for sig in sigs:
+                        result["kills"].append(kill_trial(stack, session, tel, name, sig))
                         print(json.dumps(result["kills"][-1]), file=sys.stderr, flush=True)
                 if a.soak_s > 0:
                     r0 = stack.rss_mib()
+                    step0 = status(session).get("step", 0)
                     time.sleep(a.soak_s)
                     r1 = stack.rss_mib()
-                    result["soak"] = {"seconds": a.soak_s, "rss_growth_pct": {
-                        k: round(100 * (r1[k] - r0[k]) / r0[k], 2) for k in r0 if k in r1}}
+                    result["soak"] = {"seconds": a.soak_s, "steps": status(session).get("step", 0) - step0,
+                                      "rss_mib_before": r0, "rss_mib_after": r1,
+                                      "rss_growth_pct": {k: round(100 * (r1[k] - r0[k]) / r0[k], 2)
+                                                         for k in r0 if k in r1},
+                                      "alive": stack.alive()}
+                    print(json.dumps(result["soak"]), file=sys.stderr, flush=True)
                 tel.close()
         finally:
             stack.close()
+        if "launcher" in names:
+            result["kills"] += launcher_trials(Path(tmp), sigs)
+    result["table"] = table(result["kills"], result["fuzz_rounds"], result["soak"])
+    result["seconds"] = round(time.monotonic() - t_bench, 1)
     print(json.dumps(result))
     return 0
 
