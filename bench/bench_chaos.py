@@ -74,6 +74,10 @@ SUBSCRIBED = {
 }
 OPERATOR_TOPICS = ("fault", "release")  # orders, not data: malformed payloads only
 SAFE_WITHIN_S = 0.2  # the issue's bound for a safe plate after a service dies
+FORGED_ACTION = (0.123457, -0.654321)  # no controller writes exactly this: a forged row is found by it
+# the same for forgeries that copy the learner's own identity string: only the router's access control
+# (issue "Ready for the real rig") can tell those from the learner, so they are counted apart
+COPIED_ACTION = (0.234568, -0.345679)
 
 
 # -- payloads (pure) ---------------------------------------------------------------------------------
@@ -107,8 +111,14 @@ def hostile(name: str, n: int, rng: random.Random, run_id: str = "", learner: st
     for _ in range(n):
         seq = rng.choice([0, 1, -1, 2**62, rng.randrange(1, 1000)])
         if tp is s.Command:
-            m = s.Command(seq=seq, action=(_num(rng), _num(rng)), source=rng.choice(["learner", "teleop", ""]),
-                          run_id=rng.choice([run_id, "", "forged"]), sender=rng.choice([learner, "", "outsider"]),
+            sender = rng.choice([learner, "", "outsider"])
+            mark = COPIED_ACTION if sender == learner and learner else FORGED_ACTION
+            # in range, always the marked action: a forged command the run accepted is found in its records
+            action = mark if rng.random() < 0.3 else (_num(rng), _num(rng))
+            if all(math.isfinite(v) and abs(v) <= 1 for v in action):
+                action = mark
+            m = s.Command(seq=seq, action=action, source=rng.choice(["learner", "teleop", ""]),
+                          run_id=rng.choice([run_id, "", "forged"]), sender=sender,
                           state_seq=rng.randrange(-1, 10_000), state_capture_ns=rng.randrange(0, 2**62))
         elif tp is s.State:
             m = s.State(seq=seq, puck_xy_m=(_num(rng), _num(rng)), puck_vel_mps=(_num(rng), _num(rng)),
@@ -248,9 +258,6 @@ def watchdogs_fired(link: Path) -> bool:
         port.closePort()
 
 
-FORGED_ACTION = (0.123457, -0.654321)  # no controller writes exactly this: the forger's rows are found by it
-
-
 def steps_lost_and_duplicated(steps: list[int]) -> tuple[int, int]:
     """Gaps (step numbers missing between the first and the last) and repeats in a run's step numbers."""
     if not steps:
@@ -270,9 +277,9 @@ def integrity(rows: list[dict], from_step: int) -> dict:
     """Steps lost and duplicated, and forged rows accepted, among the rows from ``from_step`` on."""
     mine = [r for r in rows if int(r.get("step", -1)) >= from_step]
     lost, dup = steps_lost_and_duplicated([int(r["step"]) for r in mine])
-    forged = sum(1 for r in mine if tuple(round(float(v), 6) for v in r.get("action", ())) == FORGED_ACTION)
-    return {"steps_lost": lost, "steps_duplicated": dup, "forged_steps_accepted": forged,
-            "rows_checked": len(mine)}
+    acts = [tuple(round(float(v), 6) for v in r.get("action", ())) for r in mine]
+    return {"steps_lost": lost, "steps_duplicated": dup, "forged_steps_accepted": acts.count(FORGED_ACTION),
+            "copied_identity_steps_accepted": acts.count(COPIED_ACTION), "rows_checked": len(mine)}
 
 
 class Forger:
@@ -383,6 +390,7 @@ def fuzz_trial(stack: Stack, session, n: int, seed: int = 0) -> dict:
                       on_msg=lambda c: real.__setitem__("n", real["n"] + (c.sender == learner and learner != "")))
     rss0 = stack.rss_mib()
     step0 = st.get("step", 0)
+    row0 = max((int(r["step"]) for r in transitions(stack)), default=-1) + 1
     real0 = real["n"]
     sent = 0
     copied = 0  # hostile commands that carry the learner's own identity (the subscriber counts them too)
@@ -404,11 +412,17 @@ def fuzz_trial(stack: Stack, session, n: int, seed: int = 0) -> dict:
     own = real["n"] - real0 - copied
     cmds.close()
     sched.close()
+    time.sleep(1.0)
+    rec = integrity(transitions(stack), row0)
     return {
         "payloads_sent": sent,
         "steps_counted": steps,
         "learner_commands": own,
-        "forged_steps_accepted": max(0, steps - own),
+        "steps_beyond_learner_commands": max(0, steps - own),
+        "forged_steps_accepted": rec["forged_steps_accepted"],  # rows of the run with a forged action
+        "copied_identity_steps_accepted": rec["copied_identity_steps_accepted"],
+        "steps_lost": rec["steps_lost"],
+        "steps_duplicated": rec["steps_duplicated"],
         "rejected_by_supervisor": st1.get("rejected"),
         "alive": stack.alive(),
         "rss_mib_before": rss0,
@@ -524,7 +538,7 @@ def _kill(pid: int) -> None:
 
 
 TABLE_KEYS = ("service", "signal", "time_to_safe_plate_s", "time_to_resume_s", "steps_lost", "steps_duplicated",
-              "forged_steps_accepted")
+              "forged_steps_accepted", "copied_identity_steps_accepted")
 
 
 def table(kills: list[dict], fuzz_rounds: list[dict], soak: dict | None) -> list[dict]:

@@ -30,6 +30,16 @@ def test_only_the_runs_learner_with_finite_in_range_actions_and_rising_seq_makes
     assert sum(g.rejected.values()) == 1007
 
 
+def test_one_forged_huge_seq_is_refused_and_the_real_learner_goes_on():
+    g = StepGate("r", learner="L")
+    assert g.admit(_c(10), now_s=0.0) == ""
+    assert "more than the learner can have sent" in g.admit(_c(2**62), now_s=0.5)  # the fuzz's copy of its identity
+    assert g.admit(_c(11), now_s=0.6) == ""  # not taken for a replay
+    # a learner cut off for a long while (a router restart) comes back further ahead: still its own
+    assert g.admit(_c(11 + 20 * 15 * 60), now_s=0.6 + 20 * 60) == ""
+    assert g.counted == 3 and g.rejected == {"seq": 1}
+
+
 def test_a_new_learner_binds_and_the_old_one_no_longer_counts_first_use_when_unbound():
     g = StepGate("r")
     assert g.admit(_c(5, sender="A")) == "" and g.learner == "A"  # nobody fetched the config: first use

@@ -18,7 +18,7 @@ def test_integrity_reads_only_the_rows_from_the_kill_on_and_finds_the_forgers_ro
     rows[7]["action"] = list(FORGED_ACTION)
     rows += [{"step": 8, "action": [0.0, 0.0]}, {"step": 12, "action": [0.0, 0.0]}]
     assert integrity(rows, 5) == {"steps_lost": 2, "steps_duplicated": 1, "forged_steps_accepted": 1,
-                                  "rows_checked": 7}
+                                  "copied_identity_steps_accepted": 0, "rows_checked": 7}
     assert integrity(rows, 100)["rows_checked"] == 0
 
 
