@@ -320,6 +320,9 @@ class Forger:
 def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
     """Kill ``name`` with ``sig`` mid-run, a forger publishing all the while: time to a safe plate, time to
     resume, and the run's records around it (steps lost, duplicated, forged)."""
+    for n, p in list(stack.procs.items()):  # left dead by the trial before (out of restarts): once more
+        if p.poll() is not None:
+            stack.service(n, resume=True)
     st0 = wait(lambda: (x := status(session)) and x.get("state") == "train" and x, 90)
     if not st0:
         return {"service": name, "signal": signal.Signals(sig).name, "error": "the run was not training"}
@@ -349,14 +352,18 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
         step_dead = status(session).get("step") if name not in ("supervisor", "router") else None
         step_dead = int(step_dead if step_dead is not None else st0["step"])
         stack.service(name, resume=True)
-        # what died with it is started again, as `just up`'s restart policy does (actuation exits when its
-        # servo bus goes with the sim; the learner is restarted with --resume)
+        # what dies with it (actuation exits when its servo bus goes with the sim) or fails to start is
+        # started again, as `just up`'s restart policy does, up to three times each
+        again: dict[str, int] = {}
+
+        def restart_the_dead() -> None:
+            for n, p in list(stack.procs.items()):
+                if p.poll() is not None and again.get(n, 0) < 3:
+                    again[n] = again.get(n, 0) + 1
+                    stack.service(n, resume=True)
+
         time.sleep(0.5)
-        again = [n for n, p in stack.procs.items() if n != name and p.poll() is not None]
-        for n in again:
-            stack.service(n, resume=True)
-        if again:
-            out["restarted_too"] = again
+        restart_the_dead()
         if name == "supervisor":
             def resumed():
                 try:
@@ -364,10 +371,16 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
                 except Exception:
                     return False
             wait(resumed, 60, poll_s=0.5)
-        back = wait(lambda: (x := status(session)).get("step", -1) > step_dead + 3 and x, 120, poll_s=0.1)
+        def resumed_by() -> bool:
+            restart_the_dead()
+            return status(session).get("step", -1) > step_dead + 3
+
+        back = wait(resumed_by, 120, poll_s=0.2)
         out["time_to_resume_s"] = round(time.monotonic() - t_kill, 3) if back else None
+        if again:
+            out["restarted_too"] = again
         # a few seconds more of the forger on the resumed run, then what the records hold
-        wait(lambda: status(session).get("step", -1) > step_dead + 40, 30, poll_s=0.2)
+        wait(lambda: (restart_the_dead(), status(session).get("step", -1) > step_dead + 40)[1], 30, poll_s=0.2)
         out["forger_commands"] = forger.sent
     time.sleep(1.0)
     out.update(integrity(transitions(stack), from_step))
@@ -559,6 +572,52 @@ def table(kills: list[dict], fuzz_rounds: list[dict], soak: dict | None) -> list
     return rows
 
 
+def record(a, argv: list[str], result: dict, machine_text: str) -> None:
+    """The bench's figures as a record of the results page: the kill table, the fuzz rounds, the soak."""
+    from bench import results
+
+    def f(v):
+        return "—" if v is None else v
+
+    tables = []
+    if result["table"]:
+        cols = [["service", "Service"], ["signal", "Signal"], ["time_to_safe_plate_s", "Safe plate (s)"],
+                ["time_to_resume_s", "Resumed (s)"], ["steps_lost", "Steps lost"],
+                ["steps_duplicated", "Steps duplicated"], ["forged_steps_accepted", "Forged steps accepted"],
+                ["copied_identity_steps_accepted", "Identity-copying forgeries accepted"],
+                ["rss_growth_pct_last_fuzz_round", "RSS growth, last fuzz round (%)"]]
+        tables.append({"columns": cols, "rows": [{k: f(r.get(k)) for k, _ in cols} for r in result["table"]]})
+    if result["fuzz_rounds"]:
+        names = sorted({n for r in result["fuzz_rounds"] for n in r["rss_mib_after"]})
+        cols = [["round", "Fuzz round"], ["sent", "Payloads"], ["forged", "Forged steps accepted"],
+                ["copied", "Identity-copying accepted"], ["alive", "All alive"]] + [[n, f"{n} RSS MiB"] for n in names]
+        rows = []
+        for i, r in enumerate(result["fuzz_rounds"]):
+            row = {"round": i + 1, "sent": r["payloads_sent"], "forged": r["forged_steps_accepted"],
+                   "copied": r["copied_identity_steps_accepted"], "alive": all(r["alive"].values())}
+            row.update({n: f"{f(r['rss_mib_before'].get(n))} → {f(r['rss_mib_after'].get(n))}" for n in names})
+            rows.append(row)
+        tables.append({"columns": cols, "rows": rows})
+    if result["soak"]:
+        sk = result["soak"]
+        cols = [["service", "Service"], ["before", "RSS before (MiB)"], ["after", "RSS after (MiB)"],
+                ["growth", "Growth (%)"]]
+        tables.append({"columns": cols, "rows": [
+            {"service": n, "before": sk["rss_mib_before"][n], "after": f(sk["rss_mib_after"].get(n)),
+             "growth": f(sk["rss_growth_pct"].get(n))} for n in sk["rss_mib_before"]]})
+    setting = (f"The whole stack as processes (PID baseline learner, sim rig); kills by SIGKILL/SIGTERM with a forger "
+               f"publishing Commands throughout; {a.fuzz} malformed + {a.fuzz} hostile payloads per subscribed topic "
+               f"per fuzz round, {a.fuzz_rounds} round(s)")
+    if result["soak"]:
+        setting += f"; a soak of {result['soak']['seconds']:g} s ({result['soak']['steps']} steps)"
+    setting += (f". Whole bench {result['seconds']:g} s. Safe plate: actuation, its servos' bus watchdog fired at 200 ms "
+                "(read over the servo link); router and sim, not observable (—). Steps lost/duplicated and forgeries "
+                "from the run's transitions.jsonl from the kill on.")
+    results.record(a.record, "Chaos: kills, fuzz and soak on the whole stack",
+                   results.reproducible("python bench/bench_chaos.py", argv), tables, machine_text=machine_text,
+                   order=760, setting=setting, data={"raw": result})
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fuzz-count", "--fuzz", dest="fuzz", type=int, default=2000,
@@ -567,7 +626,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--services", default="router,sim,perception,actuation,supervisor,learner,launcher")
     ap.add_argument("--signals", default="KILL,TERM")
     ap.add_argument("--soak-s", type=float, default=0.0, help="then run this long and report RSS growth")
+    ap.add_argument("--record", default=None, metavar="NAME",
+                    help="also write the figures to docs/results/records/NAME.json")
+    argv = sys.argv[1:] if argv is None else argv
     a = ap.parse_args(argv)
+    from bench import results
+
+    if a.record is not None and not results.valid_id(a.record):
+        ap.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
+    machine_text = results.machine() if a.record else ""
     from shared.bus import Subscriber, open_session
 
     # a SIGTERM to the bench stops its services too (SystemExit runs the finally below)
@@ -627,6 +694,8 @@ def main(argv: list[str] | None = None) -> int:
             result["kills"] += launcher_trials(Path(tmp), sigs)
     result["table"] = table(result["kills"], result["fuzz_rounds"], result["soak"])
     result["seconds"] = round(time.monotonic() - t_bench, 1)
+    if a.record:
+        record(a, argv, result, machine_text)
     print(json.dumps(result))
     return 0
 
