@@ -519,6 +519,10 @@ def launcher_trials(tmp: Path, signals: list[int]) -> list[dict]:
     out = []
     try:
         launcher = up()
+        from tests.procs import wait_port
+
+        if not wait_port(port, 60):
+            return [{"service": "launcher", "error": "its router did not start"}]
         with open_session(connect=[ep]) as session:
             for sig in signals:
                 row, launcher = trial(session, launcher, sig)

@@ -397,6 +397,15 @@ class SupervisorService:
             return {"recovered": 0, "learner": f"no answer: {e}"}
         if not isinstance(rep, dict) or not rep.get("ok"):
             return {"recovered": 0, "learner": f"refused: {rep.get('error') if isinstance(rep, dict) else rep}"}
+        cmds = rep.get("commands") or []
+        sender = rep.get("sender")
+        if isinstance(sender, str) and sender and all(
+            isinstance(c, dict) and isinstance(c.get("command"), dict) and c["command"].get("sender") == sender
+            and c["command"].get("run_id") == run_id for c in cmds
+        ):
+            # the learner that answers for the run (and whose held commands are its own) drives it: bound now,
+            # before a command of any other sender could be trusted on first use by this restarted supervisor
+            self.step_gate.bind(sender[:64])
         n = bad = 0
         for item in rep.get("commands") or []:
             try:
