@@ -274,7 +274,7 @@ class UpdateChoice:
 
     precision: str  # fp32 or bf16 (autocast)
     requested: str
-    fp32_ms: float | None = None  # one update (batch, loss, backward, Adam), fastest of the check
+    fp32_ms: float | None = None  # one update (loss, backward, Adam): median CPU ms over the check
     bf16_ms: float | None = None
     loss_rel_err: float | None = None  # |Δ mean loss| / fp32's over the check's last third
     reason: str = ""
@@ -297,24 +297,31 @@ def loss_agreement(ref: list[float], low: list[float], tol: float = LOSS_TOL) ->
 
 
 def update_losses(
-    model: DynamicsModel, batches: list, gamma: float, bf16: bool, device: torch.device
-) -> tuple[list[float], float]:
-    """(losses, fastest update in ms) of a copy of ``model`` trained on ``batches`` by Adam."""
+    model: DynamicsModel, batches: list, gamma: float, device: torch.device
+) -> dict[str, tuple[list[float], float]]:
+    """{"fp32" | "bf16": (losses, median CPU ms per update)} of two copies of ``model`` trained on
+    ``batches`` by Adam, one in fp32 and one under bf16 autocast, a step of each in turn.
+
+    Taking turns and timing the thread's own CPU keeps the comparison fair on a busy machine:
+    neither path gets a quieter moment, and time spent descheduled is not counted.
+    """
     import copy
 
-    m = copy.deepcopy(model).to(device)
-    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
-    losses, best = [], float("inf")
+    runs = {}
+    for name in ("fp32", "bf16"):
+        m = copy.deepcopy(model).to(device)
+        runs[name] = (m, torch.optim.Adam(m.parameters(), lr=1e-3), [], [])
     for b in batches:
-        t0 = time.perf_counter()
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            loss, _ = m.loss(b, gamma)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        best = min(best, time.perf_counter() - t0)
-    return losses, best * 1e3
+        for name, (m, opt, losses, ms) in runs.items():
+            t0 = time.thread_time()
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=name == "bf16"):
+                loss, _ = m.loss(b, gamma)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            ms.append((time.thread_time() - t0) * 1e3)
+    return {name: (losses, float(np.median(ms))) for name, (_, _, losses, ms) in runs.items()}
 
 
 def choose_updates(
@@ -348,10 +355,10 @@ def choose_updates(
             for o, a, r, o2 in synthetic_transitions(512, seed + 2):
                 buf.add(o, a, r, o2)
             batches = [buf.sample(batch_size, device) for _ in range(UPDATE_STEPS)]
-            ref, t32 = update_losses(model, batches, gamma, False, device)
-            low, t16 = update_losses(model, batches, gamma, True, device)
+            both = update_losses(model, batches, gamma, device)
     finally:
         torch.set_num_threads(threads)
+    (ref, t32), (low, t16) = both["fp32"], both["bf16"]
     ok, err = loss_agreement(ref, low)
     if not ok:
         pick, why = "fp32", f"bf16 training losses drift {err:.1%} from fp32's"
