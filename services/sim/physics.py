@@ -94,7 +94,7 @@ _MAX_CHUNK = 200
 
 @dataclass(frozen=True)
 class CameraError:
-    """What a randomised plant's camera gets wrong (the env's measurement applies it)."""
+    """What a randomised plant's camera gets wrong: the env's measurement applies it, sim serve renders it."""
 
     delay_s: float  # frame latency
     scale: float = 1.0  # puck position scale
