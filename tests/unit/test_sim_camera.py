@@ -92,14 +92,20 @@ def test_the_nominal_plant_renders_the_configured_camera():
     assert np.array_equal(a, b)
 
 
-def test_frames_arrive_the_plants_extra_latency_after_their_capture(loud):
-    """A step in the plate's tilt shows in the delivered frames the drawn latency (beyond the nominal) late."""
+@pytest.mark.parametrize("plant", ["randomised", "nominal"])
+def test_frames_arrive_the_plants_extra_latency_after_their_capture(plant):
+    """A step in the plate's tilt shows in the delivered frames the drawn latency (beyond the nominal) late;
+    on the nominal plant within a frame period."""
+    loud = load_config("center", overrides={"sim.plant": plant, **LOUD})
     rig = Rig(loud, rig_rng(SEED))
     chain = CommandChain(loud.actuation, loud.geometry, smoothing=0.0)
     rig.set_goal_ticks(chain.level_ticks())
     delay = camera_delay_s(loud, rig.params.camera)
-    assert delay == pytest.approx(rig.params.camera.delay_s - loud.sim.measurement.delay_s)
-    assert delay > 0.05
+    if plant == "nominal":
+        assert rig.params.camera is None and delay == 0.0
+    else:
+        assert delay == pytest.approx(rig.params.camera.delay_s - loud.sim.measurement.delay_s)
+        assert delay > 0.05
     frames = DelayedFrames(delay)
     period = 1.0 / loud.camera.fps
     renderer = Renderer(loud, seed=1, camera_error=rig.params.camera)
