@@ -29,8 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.agent import Agent
-
-G_MPS2 = 9.81
+from shared.kinematics import G_MPS2
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import numpy as np
 
 from shared.config import GeometryConfig, ServoCalib
 
+G_MPS2 = 9.81  # standard gravity, m/s² (one definition for the sim's puck and the PID baseline)
 TICKS_PER_REV = 4096
 RAD_PER_TICK = 2 * math.pi / TICKS_PER_REV
 

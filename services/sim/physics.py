@@ -69,9 +69,9 @@ from typing import NamedTuple
 import numpy as np
 
 from services.sim import hsa
-from services.sim.puck import G_MPS2, PuckModel, PuckParams
+from services.sim.puck import PuckModel, PuckParams
 from shared.config import Config
-from shared.kinematics import RAD_PER_TICK, StewartGeometry, hexagon_apothem
+from shared.kinematics import G_MPS2, RAD_PER_TICK, StewartGeometry, hexagon_apothem
 
 TICKS_PER_RAD = 1.0 / RAD_PER_TICK
 _ALL_TRUE = np.ones(6, bool).tobytes()

@@ -30,7 +30,6 @@ import numpy as np
 
 from shared.kinematics import hexagon_apothem
 
-G_MPS2 = 9.81
 _C30 = math.cos(math.pi / 6)
 # below this normal speed a wall contact is treated as resting (no bounce)
 _REST_SPEED_MPS = 0.01
