@@ -206,6 +206,16 @@ class Stack:
                 pass
         return out
 
+    def restart_dead(self, budget: dict[str, int], limit: int = 3) -> list[str]:
+        """Start again what died (as `just up`'s restart policy does), ``limit`` times per service."""
+        done = []
+        for n, p in list(self.procs.items()):
+            if p.poll() is not None and budget.get(n, 0) < limit:
+                budget[n] = budget.get(n, 0) + 1
+                self.service(n, resume=True)
+                done.append(n)
+        return done
+
     def alive(self) -> dict[str, bool]:
         return {n: p.poll() is None for n, p in self.procs.items()}
 
@@ -614,10 +624,14 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
                f"per fuzz round, {a.fuzz_rounds} round(s)")
     if result["soak"]:
         setting += f"; a soak of {result['soak']['seconds']:g} s ({result['soak']['steps']} steps)"
-    setting += (f". Whole bench {result['seconds']:g} s. Safe plate: actuation, its servos' bus watchdog fired at 200 ms "
-                "(read over the servo link); router and sim, not observable (—). Steps lost/duplicated and forgeries "
-                "from the run's transitions.jsonl from the kill on.")
-    results.record(a.record, "Chaos: kills, fuzz and soak on the whole stack",
+    setting += (f". Whole bench {result['seconds']:g} s. Safe plate: for actuation, 0.2 if all six servos' bus "
+                "watchdogs had fired 200 ms after the kill (read over the servo link), — if not; router and sim, not "
+                "observable (—); the others, until actuation's telemetry said it holds level. Steps lost/duplicated and "
+                "forgeries from the run's transitions.jsonl from the kill on.")
+    parts = [p for p, on in (("kills", bool(result["table"])), (f"fuzz ({a.fuzz:,} + {a.fuzz:,} per topic)",
+                                                                 bool(result["fuzz_rounds"])),
+                             (f"a {a.soak_s:g} s soak", bool(result["soak"]))) if on]
+    results.record(a.record, "Chaos on the whole stack: " + ", ".join(parts),
                    results.reproducible("python bench/bench_chaos.py", argv), tables, machine_text=machine_text,
                    order=760, setting=setting, data={"raw": result})
 
@@ -667,7 +681,12 @@ def main(argv: list[str] | None = None) -> int:
                                     "overrides": {"task.train_steps": 1_000_000}}, timeout_s=10)
                 if not rep.get("ok"):
                     raise RuntimeError(f"run start failed: {rep}")
-                wait(lambda: status(session).get("step", 0) > 20, 120, poll_s=0.5)
+                # a service that fails to start (actuation, when the emulated servos answer late on a loaded
+                # machine) is started again, as up would
+                start_budget: dict[str, int] = {}
+                wait(lambda: (stack.restart_dead(start_budget), status(session).get("step", 0) > 20)[1], 180,
+                     poll_s=0.5)
+                result["restarted_at_start"] = start_budget
                 for k in range(a.fuzz_rounds if a.fuzz > 0 else 0):  # first: on a healthy, training run
                     t0 = time.monotonic()
                     r = fuzz_trial(stack, session, a.fuzz, seed=k)
@@ -681,15 +700,22 @@ def main(argv: list[str] | None = None) -> int:
                         result["kills"].append(kill_trial(stack, session, tel, name, sig))
                         print(json.dumps(result["kills"][-1]), file=sys.stderr, flush=True)
                 if a.soak_s > 0:
+                    soak_budget: dict[str, int] = {}
+                    wait(lambda: (stack.restart_dead(soak_budget), status(session).get("state") == "train")[1], 120,
+                         poll_s=0.5)
+                    time.sleep(5.0)
                     r0 = stack.rss_mib()
                     step0 = status(session).get("step", 0)
-                    time.sleep(a.soak_s)
+                    t_end = time.monotonic() + a.soak_s
+                    while time.monotonic() < t_end:
+                        time.sleep(min(5.0, max(0.0, t_end - time.monotonic())))
+                        stack.restart_dead(soak_budget)
                     r1 = stack.rss_mib()
                     result["soak"] = {"seconds": a.soak_s, "steps": status(session).get("step", 0) - step0,
                                       "rss_mib_before": r0, "rss_mib_after": r1,
                                       "rss_growth_pct": {k: round(100 * (r1[k] - r0[k]) / r0[k], 2)
                                                          for k in r0 if k in r1},
-                                      "alive": stack.alive()}
+                                      "alive": stack.alive(), "restarted": soak_budget}
                     print(json.dumps(result["soak"]), file=sys.stderr, flush=True)
                 tel.close()
         finally:
