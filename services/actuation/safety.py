@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import ActuationConfig
+from shared.sequence import SeqTracker
 
 HW_ERROR_NAMES = {
     0: "input voltage",
@@ -149,7 +150,7 @@ class CommandGate:
         self._sched = None
         self._sched_t = -1e18
         self._states: OrderedDict[int, tuple[int, float]] = OrderedDict()
-        self._last_seq: dict[str, int] = {}
+        self._seqs = SeqTracker()
         self.refused: dict[str, int] = {}
 
     def observe_schedule(self, sched, now_s: float) -> None:
@@ -185,9 +186,8 @@ class CommandGate:
             return self._refuse("run", f"a command for run {cmd.run_id!r}, not the current {run.run_id!r}")
         if run.learner and cmd.sender != run.learner:
             return self._refuse("sender", f"a command from {cmd.sender!r}, not run {run.run_id}'s learner")
-        last = self._last_seq.get(cmd.sender)
-        if last is not None and cmd.seq <= last:
-            return self._refuse("seq", f"command seq {cmd.seq} after {last}: a duplicate or a replay")
+        if why := self._seqs.problem(cmd.sender, cmd.seq, now_s):
+            return self._refuse("seq", why)
         st = self._states.get(cmd.state_seq)
         if st is None or st[0] != cmd.state_capture_ns:
             return self._refuse("state", f"a command from state {cmd.state_seq}, which this service never saw")
@@ -200,5 +200,5 @@ class CommandGate:
         if self._tokens < 1.0:
             return self._refuse("rate", "commands faster than the task's control rate")
         self._tokens -= 1.0
-        self._last_seq[cmd.sender] = cmd.seq
+        self._seqs.accept(cmd.sender, cmd.seq, now_s)
         return ""

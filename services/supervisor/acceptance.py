@@ -5,9 +5,7 @@ Command only if it carries the current run's id, the identity of the learner
 that fetched the run's config (``Command.sender``; the first sender with the
 right run id when no learner has fetched it since this supervisor started),
 a ``seq`` above the last one counted from that learner (and not further above
-it than the learner could have counted since: ``SEQ_SLACK`` plus
-``SEQ_RATE_HZ`` a second, so one forged command with a huge ``seq`` cannot
-make every later command of the real learner a "replay"), and a finite action
+it than the learner could have counted since: ``shared.sequence``), and a finite action
 inside [-1, 1]². Everything else is rejected, counted by kind, and reported.
 
 A liveliness token proves only that some session declared it; a service whose
@@ -22,18 +20,18 @@ from __future__ import annotations
 import math
 import time
 
+from shared.sequence import SeqTracker
+
 TRAFFIC_BACKED = ("learner",)  # services whose liveliness must be backed by their messages
 
 
-SEQ_SLACK = 1000  # how far a learner's seq may run ahead of the last one counted, plus
-SEQ_RATE_HZ = 1000.0  # this many a second since it: far above any control rate (with the sim faster than real time)
 
 
 class StepGate:
     def __init__(self, run_id: str, learner: str = ""):
         self.run_id = run_id
         self.learner = learner  # "" until a learner fetches the config or (first use) sends a command
-        self._last_seq: dict[str, tuple[int, float]] = {}  # sender → (last counted seq, when)
+        self._seqs = SeqTracker()
         self.rejected: dict[str, int] = {}
         self.counted = 0
 
@@ -62,15 +60,9 @@ class StepGate:
         if any(abs(v) > 1.0 for v in a):
             return self._reject("range", f"an action {tuple(a)} outside [-1, 1]²")
         now = time.monotonic() if now_s is None else now_s
-        prev = self._last_seq.get(cmd.sender)
-        if prev is not None:
-            last, t_last = prev
-            if cmd.seq <= last:
-                return self._reject("seq", f"command seq {cmd.seq} after {last}: a duplicate or a replay")
-            if cmd.seq - last > SEQ_SLACK + SEQ_RATE_HZ * max(now - t_last, 0.0):
-                return self._reject("seq", f"command seq {cmd.seq} jumps {cmd.seq - last} past {last}: "
-                                           "more than the learner can have sent since")
-        self._last_seq[cmd.sender] = (cmd.seq, now)
+        if why := self._seqs.problem(cmd.sender, cmd.seq, now):
+            return self._reject("seq", why)
+        self._seqs.accept(cmd.sender, cmd.seq, now)
         self.counted += 1
         return ""
 

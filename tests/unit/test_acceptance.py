@@ -33,7 +33,7 @@ def test_only_the_runs_learner_with_finite_in_range_actions_and_rising_seq_makes
 def test_one_forged_huge_seq_is_refused_and_the_real_learner_goes_on():
     g = StepGate("r", learner="L")
     assert g.admit(_c(10), now_s=0.0) == ""
-    assert "more than the learner can have sent" in g.admit(_c(2**62), now_s=0.5)  # the fuzz's copy of its identity
+    assert "more than its sender can have sent" in g.admit(_c(2**62), now_s=0.5)  # the fuzz's copy of its identity
     assert g.admit(_c(11), now_s=0.6) == ""  # not taken for a replay
     # a learner cut off for a long while (a router restart) comes back further ahead: still its own
     assert g.admit(_c(11 + 20 * 15 * 60), now_s=0.6 + 20 * 60) == ""

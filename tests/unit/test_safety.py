@@ -344,6 +344,19 @@ def test_the_gate_admits_only_the_current_runs_learner_with_fresh_state_at_the_t
     assert "no run" in g.admit(_cmd(500, state_seq=1000, capture=100), 2.05)
 
 
+def test_one_forged_huge_seq_with_a_copied_identity_does_not_lock_the_learner_out(cfg):
+    from services.actuation.safety import CommandGate
+
+    g = CommandGate(cfg.actuation, control_hz=10.0)
+    g.observe_schedule(_Sched(), 0.0)
+    g.observe_state(7, 77, 0.0)
+    assert g.admit(_cmd(1), 0.05) == ""
+    g.observe_state(8, 88, 0.1)
+    assert "more than its sender can have sent" in g.admit(_cmd(2**62, state_seq=8, capture=88), 0.15)
+    g.observe_state(9, 99, 0.2)
+    assert g.admit(_cmd(2, state_seq=9, capture=99), 0.25) == ""  # the real learner's next command still drives
+
+
 def test_an_outsider_at_30_hz_never_drives_the_plate_during_a_run(service, cfg):
     act, bus, pubs, alerts = service
     clk = act.fake_clock
