@@ -1,0 +1,142 @@
+"""The whole stack's deadlines under `just up`, from the run's own records, as one JSON object.
+
+Starts `just up` (``python -m services.launcher``) on a free port with its own
+runs directory, once per variant (``--variant`` sets the launcher's own
+``key=value`` options, e.g. ``side_nice=0``; give several to compare them, in
+turn, ``--rounds`` times), lets the default run pass ``--warmup`` steps (the
+agent's build and K's sizing), then counts ``--steps`` control steps and reads
+the learner's deadline misses from the run's ``learner.jsonl`` (the supervisor's
+record of LearnerStats). Per variant and round: misses per 1,000 steps, the
+plan's p50/p99 and K at the end, and every service's CPU (% of one core, user +
+system from /proc) over the counted steps.
+
+    .venv/bin/python bench/bench_up.py [--steps 2000] [--rounds 2] [--variant side_nice=0 --variant side_nice=10]
+
+The CPU model and the load average before each round are printed alongside: on
+a shared host the neighbours move the misses more than most variants do, so
+compare variants of one run, alternated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_s(pid: int) -> float:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(f[11]) + int(f[12])) / TICK
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor()
+
+
+def last_stats(path: Path) -> dict | None:
+    """The newest whole LearnerStats row of a run's learner.jsonl."""
+    if not path.exists():
+        return None
+    for line in reversed(path.read_text().splitlines()):
+        try:
+            return json.loads(line)
+        except json.JSONDecodeError:
+            continue
+    return None
+
+
+def one(variant: list[str], steps: int, warmup: int, timeout_s: float) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="softstewart-bench-up-"))
+    runs = tmp / "runs"
+    out = open(tmp / "up.out", "w")
+    up = subprocess.Popen([sys.executable, "-m", "services.launcher", f"listen=tcp/127.0.0.1:{_free_port()}",
+                           f"runs={runs}", f"dashboard={_free_port()}", *variant], cwd=REPO, stdout=out,
+                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+    load = os.getloadavg()[0]
+    try:
+        deadline = time.monotonic() + timeout_s
+        while "Ctrl-C" not in (tmp / "up.out").read_text():
+            if up.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"`just up` did not come up: {(tmp / 'up.out').read_text()[-2000:]}")
+            time.sleep(0.5)
+        kids = json.loads((runs / ".up" / "up.pid").read_text())["children"]
+        run_dir = next(d for d in runs.iterdir() if d.name != ".up")
+        log = run_dir / "learner.jsonl"
+
+        def wait_step(n: int) -> dict:
+            while (st := last_stats(log)) is None or st["step"] < n:
+                if up.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"the run did not reach step {n}; see {tmp}")
+                time.sleep(0.5)
+            return st
+
+        s0 = wait_step(warmup)
+        c0, t0 = {n: cpu_s(p) for n, p in kids.items()}, time.monotonic()
+        s1 = wait_step(s0["step"] + steps)
+        dt = time.monotonic() - t0
+        c1 = {n: cpu_s(p) for n, p in kids.items()}
+        n = s1["step"] - s0["step"]
+        return {
+            "variant": " ".join(variant) or "defaults", "load_avg_1min_before": round(load, 1),
+            "steps": n, "seconds": round(dt, 1),
+            "deadline_misses": s1["deadline_misses"] - s0["deadline_misses"],
+            "misses_per_1000_steps": round(1000 * (s1["deadline_misses"] - s0["deadline_misses"]) / max(n, 1), 1),
+            "plan_ms_p50": round(s1["plan_ms_p50"], 1), "plan_ms_p99": round(s1["plan_ms_p99"], 1),
+            "samples": s1.get("samples"), "precision": s1.get("precision"),
+            "cpu_pct": {k: round(100 * (c1[k] - c0[k]) / dt, 1) for k in c1},
+        }
+    finally:
+        up.send_signal(signal.SIGINT)  # `just up`'s Ctrl-C: every service stopped in order
+        try:
+            up.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait(10)
+        out.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000, help="control steps counted per variant and round")
+    ap.add_argument("--warmup", type=int, default=60, help="steps of the run before counting starts")
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--variant", action="append", default=None,
+                    help="launcher options of one variant, space-separated (repeat to compare; default: none)")
+    a = ap.parse_args(argv)
+    variants = [v.split() for v in (a.variant or [""])]
+    rows = []
+    for _ in range(a.rounds):
+        for v in variants:
+            rows.append(one(v, a.steps, a.warmup, timeout_s=300 + a.steps / 5))
+    print(json.dumps({"bench": "up", "cpu": cpu_model(), "cores": os.cpu_count(), "steps": a.steps,
+                      "rounds": a.rounds, "runs": rows}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
