@@ -8,8 +8,9 @@ learner (the PID baseline, so that no learning time is measured) as processes, s
 then, for each service in turn and for SIGKILL and SIGTERM, with a forger publishing Commands for
 the run under an identity of its own all the while (a distinctive action, so its rows are found):
 
-* kills it while the run trains and measures the **time to a safe plate**: for actuation, whether
-  all six servos report their bus watchdog fired 200 ms after the kill (read once over the servo
+* kills it while the run trains and measures the **time to a safe plate after its death** (its exit:
+  SIGTERM lets it finish its work first, and that time is reported apart): for actuation, whether
+  all six servos report their bus watchdog fired 200 ms after its death (read once over the servo
   link with dynamixel-sdk, as any packet feeds the watchdog: they stopped by themselves); for the others, until actuation's telemetry says it holds the
   plate level (commands stopped or state went invalid), or the run pauses (supervisor: the
   learner holds once the Schedule goes stale, and actuation levels);
@@ -338,9 +339,13 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
         except subprocess.TimeoutExpired:
             stack.procs[name].kill()
             stack.procs[name].wait(5)
+        # its death is its exit: SIGTERM lets a service finish its work first (the learner its checkpoint),
+        # and the plate is timed from then
+        t_dead = time.monotonic()
+        out["exit_s"] = round(t_dead - t_kill, 3)
         if name == "actuation":
             # any packet to a servo feeds its watchdog, so look once, at the 200 ms mark
-            time.sleep(max(0.0, SAFE_WITHIN_S - (time.monotonic() - t_kill)))
+            time.sleep(max(0.0, SAFE_WITHIN_S - (time.monotonic() - t_dead)))
             out["servos_stopped_by_watchdog_within_s"] = SAFE_WITHIN_S if watchdogs_fired(stack.link) else None
             out["time_to_safe_plate_s"] = SAFE_WITHIN_S if out["servos_stopped_by_watchdog_within_s"] else None
         elif name == "router":
@@ -349,7 +354,7 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
             out["time_to_safe_plate_s"] = None  # the sim is the rig: no plate left to make safe
         else:
             safe = wait(lambda: (m := tel.latest(max_age_s=0.3)) is not None and m.holding_level, 5)
-            out["time_to_safe_plate_s"] = round(time.monotonic() - t_kill, 3) if safe else None
+            out["time_to_safe_plate_s"] = round(time.monotonic() - t_dead, 3) if safe else None
         step_dead = status(session).get("step") if name not in ("supervisor", "router") else None
         step_dead = int(step_dead if step_dead is not None else st0["step"])
         stack.service(name, resume=True)
@@ -496,10 +501,15 @@ def launcher_trials(tmp: Path, signals: list[int]) -> list[dict]:
         if sig == signal.SIGTERM:
             act = [kids["actuation"]] if "actuation" in kids else []
             gone = wait(lambda: not _pids_alive(act), 60, poll_s=0.02)
-            row["time_to_safe_plate_s"] = round(time.monotonic() - t_kill, 3) if gone and act else None
+            t_safe = time.monotonic()
             launcher.wait(60)
+            t_dead = time.monotonic()
+            row["exit_s"] = round(t_dead - t_kill, 3)
+            # actuation parks the plate and exits before the launcher does: safe at its death
+            row["time_to_safe_plate_s"] = round(max(0.0, t_safe - t_dead), 3) if gone and act else None
         else:
             launcher.wait(10)
+            row["exit_s"] = round(time.monotonic() - t_kill, 3)
             # its services run on, the run with them: the plate is never left unsafe
             row["time_to_safe_plate_s"] = 0.0
             row["services_ran_on"] = _pids_alive(kids.values())
@@ -555,7 +565,7 @@ def _kill(pid: int) -> None:
         pass
 
 
-TABLE_KEYS = ("service", "signal", "time_to_safe_plate_s", "time_to_resume_s", "steps_lost", "steps_duplicated",
+TABLE_KEYS = ("service", "signal", "exit_s", "time_to_safe_plate_s", "time_to_resume_s", "steps_lost", "steps_duplicated",
               "forged_steps_accepted", "copied_identity_steps_accepted")
 
 
@@ -586,7 +596,8 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
 
     tables = []
     if result["table"]:
-        cols = [["service", "Service"], ["signal", "Signal"], ["time_to_safe_plate_s", "Safe plate (s)"],
+        cols = [["service", "Service"], ["signal", "Signal"], ["exit_s", "Exit after the signal (s)"],
+                ["time_to_safe_plate_s", "Safe plate after its death (s)"],
                 ["time_to_resume_s", "Resumed (s)"], ["steps_lost", "Steps lost"],
                 ["steps_duplicated", "Steps duplicated"], ["forged_steps_accepted", "Forged steps accepted"],
                 ["copied_identity_steps_accepted", "Identity-copying forgeries accepted"],

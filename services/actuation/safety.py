@@ -149,13 +149,19 @@ class CommandGate:
         self._tokens_t: float | None = None
         self._sched = None
         self._sched_t = -1e18
+        self._forget_before = -1e18
         self._states: OrderedDict[int, tuple[int, float]] = OrderedDict()
         self._seqs = SeqTracker()
         self.refused: dict[str, int] = {}
 
     def observe_schedule(self, sched, now_s: float) -> None:
-        if sched is not self._sched:
+        if sched is not self._sched and now_s > self._forget_before:
             self._sched, self._sched_t = sched, now_s
+
+    def forget_schedules(self, now_s: float) -> None:
+        """The supervisor is gone: no Schedule received up to ``now_s`` names a current run."""
+        self._forget_before = now_s
+        self._sched, self._sched_t = None, -1e18
 
     def observe_state(self, seq: int, capture_ns: int, now_s: float) -> None:
         self._states[seq] = (capture_ns, now_s)

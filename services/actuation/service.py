@@ -42,6 +42,7 @@ from shared.config import Config
 
 log = logging.getLogger("softstewart.actuation")
 
+CHAIN_SERVICES = ("perception", "learner", "supervisor")  # whose death holds the plate at once
 LOOP_PERIOD_S = 0.005  # wake-up period when no command arrives: hold ramp, faults, telemetry
 HOLD_REWRITE_S = 0.5  # a level plate's goals are re-sent this often (a rebooted servo forgets them)
 KEEPALIVE_FRACTION = 0.25  # the bus is never quiet longer than this fraction of the servos' bus watchdog
@@ -66,6 +67,7 @@ class Actuation:
         wall: Callable[[], float] = time.monotonic,
     ):
         from shared.bus import Publisher, Subscriber, declare_alive
+        from shared.topics import liveliness_key
 
         self.cfg = cfg
         self.act = cfg.actuation
@@ -114,10 +116,22 @@ class Actuation:
         self.pub_telemetry = Publisher(session, "telemetry", rig)
         self.pub_alert = Publisher(session, "alert", rig)
         self.token = declare_alive(session, rig, "actuation")
+        # a control-chain service whose session ends (its liveliness token goes: at once on SIGKILL,
+        # the kernel closes its socket) holds the plate now, not a command timeout later
+        self._deaths: deque = deque()  # (service, when) not yet acted on
+        self._live_sub = session.liveliness().declare_subscriber(liveliness_key(rig, "*"), self._on_liveliness)
 
     def _on_command(self, m: schemas.Command) -> None:
         self._cmds.append((m, self.clock()))
         self._wake.set()
+
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE and name in CHAIN_SERVICES:
+            self._deaths.append((name, self.clock()))
+            self._wake.set()
 
     def _on_state(self, m: schemas.State) -> None:
         t = self.clock()
@@ -348,6 +362,13 @@ class Actuation:
                            key="refused")
             else:
                 cmd, self._last_admit_t = c, t_rx
+        while self._deaths:
+            name, t_dead = self._deaths.popleft()
+            if name == "supervisor":
+                self.gate.forget_schedules(t_dead)  # its last Schedule names no current run any more
+            if self._last_admit_t is not None and self._last_admit_t <= t_dead:
+                self._last_admit_t, cmd = None, None  # hold level until a command after the death
+            self.alert("warning", f"the {name}'s session ended: holding level", now, key=f"death-{name}")
         age = float("inf") if self._last_admit_t is None else max(0.0, now - self._last_admit_t)
         decision = self.safety.decide(now, age)
         if decision.mode is not self._mode:
@@ -440,6 +461,10 @@ class Actuation:
 
         close_all(self.sub_command, self.sub_state, self.sub_fault, self.sub_schedule, self.pub_telemetry,
                   self.pub_alert, token=self.token)
+        try:
+            self._live_sub.undeclare()
+        except Exception:
+            pass
 
 
 def serve(

@@ -99,6 +99,7 @@ def service(cfg):
     clock = FakeClock()
     act = Actuation(cfg, bus, session, "unit", clock=clock)
     act.fake_clock = clock
+    act.test_session = session
     pubs = {n: Publisher(session, n, "unit") for n in ("command", "fault", "state", "schedule")}
     alerts = Subscriber(session, "alert", "unit")
     try:
@@ -355,6 +356,54 @@ def test_one_forged_huge_seq_with_a_copied_identity_does_not_lock_the_learner_ou
     assert "more than its sender can have sent" in g.admit(_cmd(2**62, state_seq=8, capture=88), 0.15)
     g.observe_state(9, 99, 0.2)
     assert g.admit(_cmd(2, state_seq=9, capture=99), 0.25) == ""  # the real learner's next command still drives
+
+
+def test_a_chain_service_whose_session_ends_holds_the_plate_at_once(service, cfg, caplog):
+    """SIGKILL of the learner, perception or the supervisor ends its session, and its liveliness token
+    with it: actuation holds level on that, not a command timeout later; the supervisor's death also
+    voids its last Schedule, so the learner's next commands drive nothing until a new one arrives."""
+    from services.actuation.safety import Mode
+    from shared.bus import declare_alive
+
+    act, bus, pubs, alerts = service
+    clk = act.fake_clock
+    _send(act, pubs["schedule"], schemas.Schedule(run_id="r1", phase="train", learner="L1"), act.sub_schedule)
+    seq = iter(range(1, 100))
+
+    def command(state_seq: int) -> None:
+        act._states.append((state_seq, state_seq * 11, clk.t))
+        act._cmds.append((schemas.Command(seq=next(seq), action=(0.5, 0.5), source="learner", run_id="r1",
+                                          sender="L1", state_seq=state_seq, state_capture_ns=state_seq * 11), clk.t))
+
+    command(1)
+    assert act.step(clk.t).mode is Mode.TRACK
+    for name in ("learner", "perception"):
+        tok = declare_alive(act.test_session, "unit", name)
+        clk.t += 0.01
+        command(2 if name == "learner" else 3)
+        assert act.step(clk.t).mode is Mode.TRACK
+        tok.undeclare()
+        assert _wait_for(lambda: len(act._deaths) > 0)
+        clk.t += 0.01  # well inside the 0.2 s command timeout
+        d = act.step(clk.t)
+        assert d.mode is Mode.HOLD, name
+        assert f"the {name}'s session ended: holding level" in caplog.text  # an Alert on the bus too
+        clk.t += 0.01
+        command(4 if name == "learner" else 5)  # the service is back: its commands drive again
+        assert act.step(clk.t).mode is Mode.TRACK
+    tok = declare_alive(act.test_session, "unit", "supervisor")
+    tok.undeclare()
+    assert _wait_for(lambda: len(act._deaths) > 0)
+    clk.t += 0.01
+    assert act.step(clk.t).mode is Mode.HOLD
+    clk.t += 0.01
+    command(6)  # the learner still has the dead supervisor's Schedule: it drives nothing
+    assert act.step(clk.t).mode is Mode.HOLD and act.gate.refused.get("no_run") == 1
+    clk.t += 0.01
+    _send(act, pubs["schedule"], schemas.Schedule(run_id="r1", phase="train", learner="L1"), act.sub_schedule)
+    clk.t += 0.01
+    command(7)
+    assert act.step(clk.t).mode is Mode.TRACK
 
 
 def test_an_outsider_at_30_hz_never_drives_the_plate_during_a_run(service, cfg):
