@@ -473,7 +473,8 @@ class ServoBusEmulator:
         now = time.monotonic() if now_s is None else now_s
         with self._lock:
             out = bytearray()
-            self.watchdogs.check(self, now)  # before this data: a packet arriving late does not save it
+            # before this data: a packet arriving late does not save it
+            self.watchdogs.check(self, now, line_idle=not data)
             for pkt in self.parser.feed(data, now):
                 self.packets += 1
                 if pkt.crc_ok:
@@ -745,15 +746,16 @@ class BusWatchdogs:
             if s.dxl_id in ids:
                 self.last_packet_s[s.index] = now_s
 
-    def check(self, emu: ServoBusEmulator, now_s: float) -> None:
+    def check(self, emu: ServoBusEmulator, now_s: float, line_idle: bool = False) -> None:
         """Fire the watchdogs that saw no packet in time, unless this emulator was itself starved.
 
         Bytes that waited in the pty while the emulator's thread could not run were sent in time:
-        the silence is only judged between two checks close enough together (the real servo's
-        firmware never stalls).
+        when data arrives, the silence is only judged between two checks close enough together (the
+        real servo's firmware never stalls). ``line_idle``: the line had nothing waiting (an idle
+        poll), so the silence since the last packet was real however late this check runs.
         """
         last_check, self._last_check_s = self._last_check_s, now_s
-        if last_check is None or now_s - last_check > self.STARVED_S:
+        if not line_idle and (last_check is None or now_s - last_check > self.STARVED_S):
             for i, t in enumerate(self.last_packet_s):
                 if t is not None and last_check is not None:
                     self.last_packet_s[i] = max(t, last_check)  # the stall does not count as silence
@@ -849,6 +851,7 @@ class PtyLink:
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select([fd], [], [], 0.02)
+                t_select = time.monotonic()  # what select saw holds at this instant, not when we next run
             except (OSError, ValueError):
                 return
             try:
@@ -858,7 +861,7 @@ class PtyLink:
                     self.emulator.set_line_speed(line_speed_bps(fd))
                     reply = self.emulator.receive(data)
                 else:
-                    reply = self.emulator.poll()
+                    reply = self.emulator.poll(t_select)
                 if reply:
                     self._write_all(reply)
             except BlockingIOError:

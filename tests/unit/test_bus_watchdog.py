@@ -96,3 +96,13 @@ def test_actuation_arms_the_watchdog_and_rearms_it_after_it_fired():
         finally:
             act.shutdown()
             act.close()
+
+
+def test_a_late_poll_of_an_idle_line_still_fires_the_watchdog():
+    """Nothing waited in the pty (the poll found the line idle): the silence was real, however late the
+    emulator's thread got to look (on a loaded host it may wake 100 ms late, every time)."""
+    emu, _, _ = _emu()
+    _write(emu, 1, dx.ADDR_BUS_WATCHDOG, [5], 0.0)
+    emu.poll(0.02)
+    emu.poll(0.15)  # 130 ms late, the line idle: 150 ms of silence against a 100 ms watchdog
+    assert emu.watchdogs.trips == 1 and _read1(emu, 1, dx.ADDR_BUS_WATCHDOG, 0.16) == 0xFF
