@@ -30,7 +30,6 @@ import json
 import os
 import platform
 import re
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,24 +39,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.procstat import TICK, cpu_s, free_port  # noqa: E402
 from shared.bus import Subscriber, alive_services, open_session  # noqa: E402
-
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` so far (0 if it is gone)."""
-    try:
-        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(f[11]) + int(f[12])) / TICK
 
 
 def browser_cpu_s(sid: int) -> dict[str, float]:
@@ -106,7 +89,7 @@ def main() -> int:
         print(json.dumps({"bench": "dashboard", "skipped": "chromium is not installed (apt-get install chromium)"}))
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="softstewart-bench-dash-"))
-    port, dport = _free_port(), _free_port()
+    port, dport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{port}"
     c = ["--connect", ep]
     link = tmp / "ttyDXL"

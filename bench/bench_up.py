@@ -25,7 +25,6 @@ import os
 import platform
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,21 +32,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-TICK = os.sysconf("SC_CLK_TCK")
+sys.path.insert(0, str(REPO))
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cpu_s(pid: int) -> float:
-    try:
-        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(f[11]) + int(f[12])) / TICK
+from bench.procstat import cpu_s, free_port  # noqa: E402
 
 
 def cpu_model() -> str:
@@ -73,8 +60,8 @@ def one(variant: list[str], steps: int, warmup: int, timeout_s: float) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="softstewart-bench-up-"))
     runs = tmp / "runs"
     out = open(tmp / "up.out", "w")
-    up = subprocess.Popen([sys.executable, "-m", "services.launcher", f"listen=tcp/127.0.0.1:{_free_port()}",
-                           f"runs={runs}", f"dashboard={_free_port()}", *variant], cwd=REPO, stdout=out,
+    up = subprocess.Popen([sys.executable, "-m", "services.launcher", f"listen=tcp/127.0.0.1:{free_port()}",
+                           f"runs={runs}", f"dashboard={free_port()}", *variant], cwd=REPO, stdout=out,
                           stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
     load = os.getloadavg()[0]
     try:

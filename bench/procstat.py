@@ -1,0 +1,29 @@
+"""What the benches read about the processes they start: CPU seconds from /proc, a free TCP port."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stat_fields(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (None if the process is gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (0 if it is gone)."""
+    f = stat_fields(pid)
+    return 0.0 if f is None else (int(f[11]) + int(f[12])) / TICK
