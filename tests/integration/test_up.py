@@ -114,6 +114,8 @@ def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(t
                     break
                 time.sleep(0.3)
             assert st["state"] == "train" and st["step"] >= 5, st
+            while truth.latest() is None and time.monotonic() - t0 < 60:  # the subscription is new: let it reach
+                time.sleep(0.1)
             assert truth.latest() is not None and all(truth.latest().torque_on)
             run_dir = runs / st["run_id"]
             if how == "ctrl-c":
