@@ -25,6 +25,7 @@ overhead on a CPU, which autocast's casts only add to).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -132,8 +133,11 @@ def synthetic_transitions(n: int, seed: int = 0):
         obs = nxt
 
 
+@functools.lru_cache(maxsize=4)
 def probe_model(hidden: tuple[int, ...], seed: int = 0, n: int = 512, updates: int = 40) -> tuple[DynamicsModel, np.ndarray]:
     """A model of the real shapes fitted briefly to synthetic transitions, and probe states from them.
+
+    Cached: the planner's and the updates' precision checks share one fit (callers copy, never train it).
 
     A fresh model predicts almost nothing (its output layers start tiny), so every plan
     would agree; a fitted one gives scores spread as a learning run's are.

@@ -125,13 +125,10 @@ class PuckDetector:
 
     def looks_like_puck(self, frame: RectifiedView, uv: np.ndarray, r: float) -> bool:
         """A bright centre inside a dark rim, the rim darker than what surrounds it."""
-        h, w = frame.shape
-        R = int(np.ceil(1.5 * r)) + 1
-        u0, v0 = max(int(uv[0]) - R, 0), max(int(uv[1]) - R, 0)
-        u1, v1 = min(int(uv[0]) + R + 1, w), min(int(uv[1]) + R + 1, h)
-        if u1 - u0 < 4 or v1 - v0 < 4:
+        win = _window(frame, uv, int(np.ceil(1.5 * r)) + 1, 4)
+        if win is None:
             return False
-        img = np.asarray(frame.crop(u0, v0, u1, v1), np.float32)
+        img, u0, v0, u1, v1 = win
         yy, xx = np.mgrid[v0:v1, u0:u1]
         rho = np.hypot(xx - uv[0], yy - uv[1]) / max(r, 1e-6)
         centre, rim, around = img[rho < 0.5], img[(rho > 0.82) & (rho < 0.97)], img[(rho > 1.15) & (rho < 1.45)]
@@ -236,6 +233,17 @@ def _robust_circle(pts: np.ndarray, tol_px: float) -> tuple[np.ndarray, float, n
     return (*fit, keep) if keep.sum() >= 5 else None
 
 
+def _window(frame: RectifiedView, uv: np.ndarray, half: int, min_side: int):
+    """The float32 pixels within ``half`` of ``uv``, clipped to the frame, and their box (u0, v0, u1, v1);
+    None when the clipped box is narrower than ``min_side``."""
+    h, w = frame.shape
+    u0, v0 = max(int(uv[0]) - half, 0), max(int(uv[1]) - half, 0)
+    u1, v1 = min(int(uv[0]) + half + 1, w), min(int(uv[1]) + half + 1, h)
+    if u1 - u0 < min_side or v1 - v0 < min_side:
+        return None
+    return np.asarray(frame.crop(u0, v0, u1, v1), np.float32), u0, v0, u1, v1
+
+
 def fit_rim(frame: RectifiedView, uv: np.ndarray, r: float) -> tuple[np.ndarray, float] | None:
     """The rim's centre and radius near Hough's circle (``uv``, ``r``), or None where nothing fits.
 
@@ -244,13 +252,10 @@ def fit_rim(frame: RectifiedView, uv: np.ndarray, r: float) -> tuple[np.ndarray,
     centre is the inner edge circle's (the ball never touches anything), refined together with the
     outer edge points that lie on a concentric circle of the rim's size; the radius is the rim's.
     """
-    h, w = frame.shape
-    R = int(np.ceil(1.35 * r)) + 2
-    u0, v0 = max(int(uv[0]) - R, 0), max(int(uv[1]) - R, 0)
-    u1, v1 = min(int(uv[0]) + R + 1, w), min(int(uv[1]) + R + 1, h)
-    if u1 - u0 < 8 or v1 - v0 < 8:
+    win = _window(frame, uv, int(np.ceil(1.35 * r)) + 2, 8)
+    if win is None:
         return None
-    img = np.asarray(frame.crop(u0, v0, u1, v1), np.float32)
+    img, u0, v0, u1, v1 = win
     ang = np.linspace(0, 2 * np.pi, _RAYS, endpoint=False)
     cs, sn = np.cos(ang)[:, None], np.sin(ang)[:, None]
     rho = _RHO[None, :] * r

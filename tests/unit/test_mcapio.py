@@ -90,7 +90,7 @@ def test_jpeg_frames_give_perception_the_puck_and_plate_it_finds_on_the_raw_fram
             b = jpeg_est.process(np.frombuffer(back.data, np.uint8).reshape(back.height, back.width),
                                  f.capture_stamp_ns)
             assert a.puck_valid and a.plate_valid and (b.puck_valid, b.plate_valid) == (True, True)
-            assert math.dist(a.puck_xy_m, b.puck_xy_m) < 1e-3  # within a millimetre (tracking noise: ~0.3 mm)
+            assert math.dist(a.puck_xy_m, b.puck_xy_m) < 1e-3  # within a millimetre: JPEG's loss stays below what tracking resolves
             assert max(abs(x - y) for x, y in zip(a.plate_rpy_rad, b.plate_rpy_rad, strict=True)) < math.radians(0.5)
     finally:
         raw_est.close()

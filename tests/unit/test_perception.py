@@ -260,5 +260,5 @@ def test_the_rim_is_fitted_not_the_outline_at_the_walls(cfg, renderer):
         assert st.puck_valid, k
         px_err.append(math.dist(est.last_puck.uv, uv))
         mm_err.append(math.dist(st.puck_xy_m, xy) * 1e3)
-    assert max(px_err) < 0.4, px_err  # Hough's circle alone is ~1 px off here
+    assert max(px_err) < 0.4, px_err  # Hough's circle alone takes the bulged outline here
     assert max(mm_err) < 3.0, mm_err
