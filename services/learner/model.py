@@ -31,6 +31,7 @@ A rollout scores Σ_t Q(s_t, u_t), the sum of the value head over the horizon
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -262,9 +263,23 @@ class PlanNet:
         return f
 
 
+@functools.cache
 def bf16_available() -> bool:
-    """Whether this torch has the oneDNN linear kernels the bf16 rollout uses (they may still be slow)."""
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    """Whether the oneDNN bf16 linear kernels the rollout uses run on this torch *and* this CPU.
+
+    Probed by running them once: oneDNN refuses to pack bf16 weights on a CPU without
+    AVX-512 (BW/VL/DQ) or AVX-NE-CONVERT (an AMD Zen 1, say), and a flag check would
+    have to track oneDNN's own list. They may still be slow where they run.
+    """
+    if not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
+        return False
+    try:
+        w = torch.ops.mkldnn._reorder_linear_weight(torch.ones(4, 8, dtype=torch.bfloat16), 2)
+        torch.ops.mkldnn._linear_pointwise(torch.ones(2, 8, dtype=torch.bfloat16), w,
+                                           torch.zeros(4, dtype=torch.bfloat16), "relu", [], "")
+    except RuntimeError:
+        return False
+    return True
 
 
 def _onednn_layout(t: dict[str, torch.Tensor], n_layers: int, rows: int) -> dict[str, torch.Tensor]:
@@ -274,7 +289,7 @@ def _onednn_layout(t: dict[str, torch.Tensor], n_layers: int, rows: int) -> dict
     weights are kept in fp32 too (``wv_out32``) for the first step, which centres the rest.
     """
     if not bf16_available():
-        raise ValueError("compute.precision = bf16 needs torch's oneDNN kernels, which this build lacks")
+        raise ValueError("compute.precision = bf16 needs oneDNN bf16 kernels, which this torch or this CPU lacks")
     bf = torch.bfloat16
     out: dict[str, torch.Tensor] = {}
     for name in ("d", "v"):

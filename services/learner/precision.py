@@ -247,8 +247,8 @@ def choose(
         return PrecisionChoice("fp32", requested, reason="bf16 planning is CPU-only")
     if not bf16_available():
         if requested == "bf16":
-            raise ValueError("compute.precision = bf16 needs torch's oneDNN kernels, which this build lacks")
-        return PrecisionChoice("fp32", requested, reason="no oneDNN kernels in this torch")
+            raise ValueError("compute.precision = bf16 needs oneDNN bf16 kernels, which this torch or this CPU lacks")
+        return PrecisionChoice("fp32", requested, reason="no oneDNN bf16 kernels on this torch and CPU")
     if requested == "bf16":
         return PrecisionChoice("bf16", requested, reason="asked for")
     model, states = probe_model(hidden, seed)
@@ -345,7 +345,7 @@ def choose_updates(
     if requested != "auto":
         return UpdateChoice("fp32", requested, reason="fp32 unless auto measures that bf16 pays")
     if device.type == "cpu" and not torch.backends.mkldnn.is_available():
-        return UpdateChoice("fp32", requested, reason="no oneDNN kernels in this torch")
+        return UpdateChoice("fp32", requested, reason="no oneDNN bf16 kernels on this torch and CPU")
     from services.learner.replay import ReplayBuffer
     from shared.observation import ACT_DIM, OBS_DIM
 

@@ -6,7 +6,7 @@ import torch
 from services.learner import precision as P
 from services.learner.model import PlanNet, RolloutEngine, bf16_available
 
-needs_bf16 = pytest.mark.skipif(not bf16_available(), reason="this torch has no oneDNN kernels")
+needs_bf16 = pytest.mark.skipif(not bf16_available(), reason="no oneDNN bf16 kernels on this torch and CPU")
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
