@@ -8,6 +8,8 @@ A run directory (``runs/<run id>/``) holds::
     eval.json          the last evaluation: metrics per setpoint and overall
     eval_traj.npz      its paths (puck xy), setpoints, actions, skipped steps, released flags
     summary.json       `softstewart train`: the figures it prints with --json
+    metrics.jsonl.gz   instead of metrics.jsonl in a kept copy of a finished run (services/runs/keep.py):
+                       the log reduced to what the report reads, gzip'd
 
 and, for a run on the bus (the supervisor's records and the learner service)::
 
@@ -31,10 +33,13 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import gzip
+import io
 import json
 import os
 import pickle
 import shutil
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +50,7 @@ import numpy as np
 CONFIG = "config.toml"
 RUN_META = "run.json"
 METRICS = "metrics.jsonl"
+METRICS_GZ = "metrics.jsonl.gz"
 EVENTS = "events.jsonl"
 TRANSITIONS = "transitions.jsonl"
 LEARNER_LOG = "learner.jsonl"
@@ -237,18 +243,43 @@ class JsonlWriter:
 
 
 def read_jsonl(path: str | Path) -> list[dict]:
-    """Rows of a JSON-lines file; a torn or damaged line (a crash mid-write) is skipped."""
+    """Rows of a JSON-lines file (gzip'd when its name ends in .gz); a torn or damaged line is skipped.
+
+    A gzip'd file cut short keeps the rows before the cut, as a plain one torn by a crash does.
+    """
     rows = []
     path = Path(path)
     if not path.is_file():
         return rows
-    with open(path, "rb") as f:
-        for raw in f:
-            try:
-                rows.append(json.loads(raw))
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                continue
+    f: IO[bytes]
+    with open(path, "rb") as raw_f:
+        f = gzip.GzipFile(fileobj=raw_f, mode="rb") if path.name.endswith(".gz") else raw_f
+        try:
+            for raw in f:
+                try:
+                    rows.append(json.loads(raw))
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    continue
+        except (EOFError, OSError, zlib.error):  # a damaged or truncated gzip stream: what came before stands
+            if f is raw_f:
+                raise
     return rows
+
+
+def read_metrics(run_dir: str | Path) -> list[dict]:
+    """The rows of a run's metrics log: ``metrics.jsonl``, else a kept copy's ``metrics.jsonl.gz``."""
+    d = Path(run_dir)
+    return read_jsonl(d / METRICS) if (d / METRICS).is_file() else read_jsonl(d / METRICS_GZ)
+
+
+def write_jsonl_gz(path: str | Path, rows: list[dict]) -> Path:
+    """``rows`` as gzip'd JSON lines, all at once (``atomic_open``); the same rows give the same bytes
+    (no time stamp in the gzip header), so a file kept in git does not change when written again."""
+    buf = io.BytesIO()
+    with gzip.GzipFile(fileobj=buf, mode="wb", compresslevel=9, mtime=0, filename="") as g:
+        for row in rows:
+            g.write(json.dumps(clean(row), separators=(",", ":")).encode() + b"\n")
+    return atomic_write(path, buf.getvalue())
 
 
 # -- checkpoints ----------------------------------------------------------------------------------

@@ -257,13 +257,18 @@ def register(app: typer.Typer) -> None:
         set_: SetOpt = None,
         out: Path = typer.Option(Path("runs/reproduce"), help="the sweep folder (run directories, logs)"),
         record: str = typer.Option("reproduce", help="the results record (docs/results/records/NAME.json)"),
+        keep: Optional[Path] = typer.Option(
+            None, help="keep a compact copy of each finished run here, and reuse the ones kept "
+            "(default: docs/results/runs/RECORD, to commit beside the record)"),
+        no_keep: bool = typer.Option(False, "--no-keep", help="keep no copy of the runs, reuse none"),
         headline: bool = typer.Option(True, help="its Table III is the README's headline table"),
         dry_run: bool = typer.Option(False, "--dry-run", help="print each run's state and command, run nothing"),
     ) -> None:
         """The paper's experiments: each cell × configuration × seed a `train` run, then the results page.
 
         Resumable: finished runs are skipped and a stopped sweep continues from its runs' checkpoints
-        when the same command runs again.
+        when the same command runs again; runs kept (--keep) by an earlier session count as finished.
+        A stopped sweep records the runs that did finish, then exits 130.
         """
         from bench import results
         from services.runs import reproduce as rp
@@ -288,7 +293,8 @@ def register(app: typer.Typer) -> None:
                     load_config(rp.CONFIGS[c][task], None, sets)
             opts = rp.Options(samples=samples, horizon=horizon, eval_steps=eval_steps, device=device,
                               threads=threads if threads is not None else (1 if jobs > 1 else None), sets=sets)
-            sweep = sw.Sweep(out, runs, opts, jobs=jobs)
+            keep_dir = None if no_keep else (keep if keep is not None else results.results_dir() / "runs" / record)
+            sweep = sw.Sweep(out, runs, opts, jobs=jobs, keep=keep_dir)
             if dry_run:
                 for run, state, args in sweep.plan():
                     typer.echo(f"{run.key}\t{state}\t" + ("" if not args else "softstewart " + " ".join(args)))
@@ -297,16 +303,17 @@ def register(app: typer.Typer) -> None:
             outcome = sweep.run()
         except (rp.ReproduceError, ConfigError) as e:
             _fail(str(e))
-        if outcome.interrupted:
-            raise typer.Exit(130)
-        if outcome.done:
+        if outcome.done:  # a stopped sweep too: what finished is recorded, the rest noted as not finished
             argv = sys.argv[sys.argv.index("reproduce") + 1:] if "reproduce" in sys.argv else []
+            unfinished = len(runs) - len(outcome.done) - len(outcome.failed) if outcome.interrupted else 0
             path = sw.write_results(
                 out, [r for r in runs if r in outcome.done], configs, record_id=record,
-                commands=results.reproducible("softstewart reproduce", argv, drop=("--out",)),
-                machine_text=machine_text, headline=headline, failed=outcome.failed,
+                commands=results.reproducible("softstewart reproduce", argv, drop=("--out", "--keep")),
+                machine_text=machine_text, headline=headline, failed=outcome.failed, unfinished=unfinished,
             )
             typer.echo(f"recorded {path}; the results page is regenerated")
+        if outcome.interrupted:
+            raise typer.Exit(130)
         if outcome.failed:
             raise typer.Exit(1)
 

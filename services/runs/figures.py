@@ -56,21 +56,29 @@ def _label(cell: str) -> str:
 
 
 def position_reward(run: dict) -> np.ndarray:
-    """Per logged step, the reward's position term a·P (the whole reward at zero velocity and action)."""
+    """Per logged step, the reward's position term a·P (the whole reward at zero velocity and action);
+    a kept run's log holds it already, as block means (``services/runs/keep.py``)."""
     from shared.reward import reward
 
+    if run.get("position_rewards") is not None:
+        return np.asarray(run["position_rewards"], float)
     puck, sp = run["puck_xy"], run["setpoint_xy"]
     zeros = np.zeros_like(puck)
     return np.asarray(reward(puck, zeros, sp, zeros, run["cfg"].reward), float).reshape(-1)
 
 
 def band(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(steps, mean, std or None) over seeds of their moving averages, cut to the shortest run."""
-    n = min(len(v) for _, v in curves)
-    idx = np.unique(np.linspace(0, n - 1, min(n, BAND_POINTS)).round().astype(int))
-    win = max(1, n // 50)
-    ys = np.stack([smooth(v[:n], win)[idx] for _, v in curves])
-    return curves[0][0][idx], ys.mean(axis=0), (ys.std(axis=0) if len(ys) > 1 else None)
+    """(steps, mean, std or None) over seeds of their moving averages, up to the shortest run's last step.
+
+    Each run is smoothed over 2 % of its own rows and read at the same steps, so a kept run's
+    block means (``services/runs/keep.py``) and another run's per-step log share one band.
+    """
+    last = min(float(np.asarray(s)[-1]) for s, _ in curves)
+    first = max(float(np.asarray(s)[0]) for s, _ in curves)
+    n = min(int(np.sum(np.asarray(s) <= last)) for s, _ in curves)
+    grid = np.unique(np.linspace(first, last, max(1, min(n, BAND_POINTS))).round())
+    ys = np.stack([np.interp(grid, np.asarray(s, float), smooth(v, max(1, len(v) // 50))) for s, v in curves])
+    return grid, ys.mean(axis=0), (ys.std(axis=0) if len(ys) > 1 else None)
 
 
 def plot_reward_bands(groups: dict[str, list[dict]], task: str, path: Path) -> Path | None:

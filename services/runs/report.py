@@ -9,8 +9,10 @@ algorithm and task, as Table III averages the seeds' errors and stds),
 figures over seeds (``services/runs/figures.py``: reward bands, corner paths,
 grid heatmaps, intact vs faulted).
 
-Reads only the run directory's config.toml, metrics.jsonl, eval.json and
-eval_traj.npz (``shared.rundir``; written by ``train`` and by a run on the bus alike); draws with matplotlib's Agg backend, no display needed.
+Reads only the run directory's config.toml, metrics.jsonl (a kept run's
+metrics.jsonl.gz, ``services/runs/keep.py``), eval.json and eval_traj.npz
+(``shared.rundir``; written by ``train`` and by a run on the bus alike); draws
+with matplotlib's Agg backend, no display needed.
 """
 
 from __future__ import annotations
@@ -40,16 +42,24 @@ def _load_run(run_dir: Path) -> dict:
         cfg = load_config(path=run_dir / rundir.CONFIG)
     except ConfigError as e:
         raise ReportError(f"{run_dir}: {e}") from None
-    steps, rewards, faults, puck, setpoint = [], [], [], [], []
-    for rec in rundir.read_jsonl(run_dir / rundir.METRICS):  # a line cut by a crash is skipped
+    from services.runs.keep import is_compact
+
+    steps, rewards, faults, puck, setpoint, position = [], [], [], [], [], []
+    rows = rundir.read_metrics(run_dir)  # a line cut by a crash is skipped
+    compact = is_compact(rows)
+    block = max([int(rec.get("n", 1)) for rec in rows] or [1]) if compact else 1
+    for rec in rows:
         if "step" not in rec or "reward" not in rec:
             continue
         steps.append(rec["step"])
         rewards.append(rec["reward"])
-        puck.append(rec.get("puck_xy_m", (math.nan, math.nan)))
-        setpoint.append(rec.get("setpoint_xy_m", (math.nan, math.nan)))
+        if compact:  # a kept run: block means, the position term computed when it was kept
+            position.append(rec.get("position_reward", math.nan))
+        else:
+            puck.append(rec.get("puck_xy_m", (math.nan, math.nan)))
+            setpoint.append(rec.get("setpoint_xy_m", (math.nan, math.nan)))
         if "fault" in rec:
-            faults.append((rec["step"], rec["fault"]))
+            faults.append((rec.get("fault_step", rec["step"]), rec["fault"]))
     try:
         ev, traj = rundir.read_eval(run_dir)
     except rundir.RunDirError as e:
@@ -64,6 +74,8 @@ def _load_run(run_dir: Path) -> dict:
         "puck_xy": np.asarray(puck, float).reshape(-1, 2),
         "setpoint_xy": np.asarray(setpoint, float).reshape(-1, 2),
         "faults": faults,
+        "position_rewards": np.asarray(position, float) if compact else None,
+        "block": block,
         "eval": ev,
         "traj": traj,
     }
@@ -110,8 +122,9 @@ def plot_reward(run: dict, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.8))
     s, r = run["steps"], run["rewards"]
     win = max(1, len(r) // 100)
-    ax.plot(s, r, color="0.8", lw=0.5, label="per step")
-    ax.plot(s, smooth(r, win), color="C0", lw=1.5, label=f"mean of {win}")
+    block = run.get("block", 1)
+    ax.plot(s, r, color="0.8", lw=0.5, label="per step" if block == 1 else f"per {block} steps")
+    ax.plot(s, smooth(r, win), color="C0", lw=1.5, label=f"mean of {win * block} steps")
     cfg = run["cfg"]
     if cfg.task.name == "arbitrary" and 0 < cfg.task.curriculum_steps <= (s.max() if s.size else 0):
         ax.axvline(cfg.task.curriculum_steps, color="C2", ls="--", lw=1, label="curriculum complete")

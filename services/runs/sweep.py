@@ -12,10 +12,21 @@ On SIGINT/SIGTERM the sweep sends each running ``train`` one SIGTERM (it
 checkpoints and exits) and waits for it. ``SWEEP/sweep.json`` keeps the
 settings every run was started with; a continued sweep must keep them.
 
-When every run is done, the results page gets one record (``bench/results.py``:
-the command, the commit, the machine, the tables of ``reproduce.tables``, every
-run's figures) and the figures of ``services/runs/figures.py`` as PNG files
-under ``figures/<record>/``.
+Each finished run is also kept (``services/runs/keep.py``): a compact copy,
+whole or absent, under ``KEEP/<run key>/`` (``reproduce --keep``; by default
+beside the record, to be committed), made when the run finishes and, for runs
+found finished in the sweep folder, when the sweep starts. A run that is not
+finished in the sweep folder but kept with the plan's length is restored into
+it (``kept`` in ``--dry-run``) and not trained again, so a sweep that spans
+sessions on fresh machines goes on from what was committed. ``KEEP/sweep.json``
+holds the settings its runs were trained with, which a sweep keeping into it
+must share, and the commits each was trained at.
+
+When the runs are done, or when the sweep was stopped with some done (trained
+now or kept), the results page gets one record (``bench/results.py``: the
+command, the commit, the machine, the tables of ``reproduce.tables``, every
+run's figures; a stopped sweep's says how many runs are not finished) and the
+figures of ``services/runs/figures.py`` as PNG files under ``figures/<record>/``.
 """
 
 from __future__ import annotations
@@ -31,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
+from services.runs import keep as kp
 from services.runs import reproduce as rp
 from shared import rundir
 from shared.process import stop_process
@@ -55,26 +67,31 @@ def inspect(run: rp.Run, sweep: Path) -> str:
         raise rp.ReproduceError(f"{run.key}: {e}") from None
 
 
-def check_settings(sweep: Path, settings: dict, write: bool = True) -> None:
-    """Refuse to continue a sweep with other settings than it was started with; record them for a new one."""
+def check_settings(sweep: Path, settings: dict, write: bool = True, flag: str = "--out") -> None:
+    """Refuse to continue a sweep with other settings than it was started with; record them for a new one.
+
+    The same holds for a folder of kept runs (``flag`` ``--keep``): its runs go into one record's tables.
+    """
     path = Path(sweep) / SWEEP_FILE
+    data: dict = {}
     if path.is_file():
         try:
-            had = json.loads(path.read_text()).get("settings", {})
-        except (OSError, json.JSONDecodeError):
-            had = None
+            data = json.loads(path.read_text())
+            had = data.get("settings")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            data, had = {}, None
         if had is not None and had != settings:
             diff = [k for k in sorted(set(had) | set(settings)) if had.get(k) != settings.get(k)]
             raise rp.ReproduceError(
                 f"{sweep} was started with other settings ({', '.join(f'{k}: {had.get(k)!r}' for k in diff)}); "
-                "continue it with those, or use another --out"
+                f"continue it with those, or use another {flag}"
             )
         if had is not None:
             return
     if not write:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    rundir.atomic_write(path, json.dumps({"settings": settings}, indent=1) + "\n")
+    rundir.atomic_write(path, json.dumps({**data, "settings": settings}, indent=1) + "\n")
 
 
 def lock(path: Path) -> int | None:
@@ -176,7 +193,8 @@ class Sweep:
     """The runs of one sweep folder, ``jobs`` at a time."""
 
     def __init__(self, sweep: Path, runs: list[rp.Run], opts: rp.Options, jobs: int = 1,
-                 stream: TextIO | None = sys.stderr, stop_timeout_s: float = 120.0, poll_s: float = 0.5):
+                 stream: TextIO | None = sys.stderr, stop_timeout_s: float = 120.0, poll_s: float = 0.5,
+                 keep: Path | None = None):
         if jobs < 1:
             raise rp.ReproduceError("--jobs must be >= 1")
         self.sweep = Path(sweep)
@@ -186,6 +204,7 @@ class Sweep:
         self.stream = stream
         self.stop_timeout_s = stop_timeout_s
         self.poll_s = poll_s
+        self.keep = None if keep is None else Path(keep)
         self._stop = threading.Event()
 
     def say(self, text: str) -> None:
@@ -211,14 +230,50 @@ class Sweep:
 
     def plan(self) -> list[tuple[rp.Run, str, list[str]]]:
         """(run, state, train arguments) for every run, finished ones with no arguments; a run that a
-        ``train`` is running now is ``busy``."""
+        ``train`` is running now is ``busy``; one not finished here but kept whole in ``keep`` is ``kept``."""
         check_settings(self.sweep, self.opts.settings(), write=False)
+        if self.keep is not None:
+            check_settings(self.keep, self.opts.settings(), write=False, flag="--keep")
         out = []
         for run in self.runs:
             state = "busy" if self.busy(run) else inspect(run, self.sweep)
-            args = [] if state in ("done", "busy") else rp.train_args(run, run.dir(self.sweep), state, self.opts)
+            if state not in ("done", "busy") and self.keep is not None \
+                    and kp.usable(kp.kept_summary(run.dir(self.keep)), run.steps):
+                state = "kept"
+            args = [] if state in ("done", "busy", "kept") else rp.train_args(run, run.dir(self.sweep), state,
+                                                                              self.opts)
             out.append((run, state, args))
         return out
+
+    def keep_run(self, run: rp.Run) -> None:
+        """Copy a finished run into ``keep`` (with the commits it was trained at), unless it is there already.
+
+        A kept copy of another length is left as it is: it is another sweep's run, and the copy is all
+        that is left of it once its sweep folder is gone.
+        """
+        if self.keep is None:
+            return
+        dest = run.dir(self.keep)
+        had = kp.kept_summary(dest)
+        if had is not None and had.get("steps") != run.steps:
+            self.say(f"{run.key}: not kept; {self.keep} keeps it with {had.get('steps')} steps, not "
+                     f"{run.steps} (use another --keep or --record)")
+            return
+        if not kp.same(run.dir(self.sweep), dest):
+            try:
+                kp.keep_run(run.dir(self.sweep), dest)
+            except (OSError, ValueError, KeyError) as e:  # the disk, or a run directory missing a file
+                self.say(f"{run.key}: could not keep it in {self.keep}: {e}")
+                return
+        for c in run_commits(self.sweep).get(run.key, []):
+            note_start(self.keep, run, c)
+
+    def restore(self, run: rp.Run) -> None:
+        """Put a kept run into the sweep folder, as if trained there (the commits it was trained at too)."""
+        assert self.keep is not None
+        kp.restore_run(run.dir(self.keep), run.dir(self.sweep))
+        for c in run_commits(self.keep).get(run.key, []):
+            note_start(self.sweep, run, c)
 
     def request_stop(self, *_):
         self._stop.set()
@@ -229,17 +284,27 @@ class Sweep:
         from bench.results import commit as current_commit
 
         check_settings(self.sweep, self.opts.settings())
+        if self.keep is not None:
+            check_settings(self.keep, self.opts.settings(), flag="--keep")
         commit = current_commit()
         res = Outcome()
         todo = []
+        restored = 0
         for run, state, args in self.plan():
             if state == "done":
                 res.done.append(run)
+                self.keep_run(run)
+            elif state == "kept":
+                self.restore(run)
+                res.done.append(run)
+                restored += 1
             elif state == "busy":
                 res.failed.append((run, "a train of an earlier sweep is still running it"))
                 self.say(f"{run.key}: a train of an earlier sweep is still running it; skipped")
             else:
                 todo.append((run, state, args))
+        if restored:
+            self.say(f"restored {restored} kept run(s) from {self.keep}; they are not trained again")
         self.say(f"{len(self.runs)} runs in {self.sweep}: {len(res.done)} finished, {len(todo)} to run, "
                  f"{self.jobs} at a time")
         running: list[_Child] = []
@@ -282,6 +347,7 @@ class Sweep:
                         ev = json.loads((child.run.dir(self.sweep) / rundir.SUMMARY).read_text())["eval"]
                         self.say(f"done {child.run.key}: {100 * ev['mean_error_m']:.2f} ± "
                                  f"{100 * ev['std_error_m']:.2f} cm, {mins:.1f} min")
+                        self.keep_run(child.run)
                     else:
                         why = f"exit {rc}: {child.tail()}"
                         res.failed.append((child.run, why))
@@ -342,8 +408,12 @@ def run_rows(sweep: Path, runs: list[rp.Run]) -> list[dict]:
 
 
 def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record_id: str, commands: list[str],
-                  machine_text: str, headline: bool = True, failed: list[tuple[rp.Run, str]] | None = None) -> Path:
-    """The sweep's record and figures in the results folder; returns the record's path."""
+                  machine_text: str, headline: bool = True, failed: list[tuple[rp.Run, str]] | None = None,
+                  unfinished: int = 0) -> Path:
+    """The sweep's record and figures in the results folder; returns the record's path.
+
+    ``unfinished``: the runs of a stopped sweep that are not done yet (the record says so).
+    """
     from bench import results
     from services.runs import figures
     from services.runs.report import _load_run
@@ -367,6 +437,9 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
                          f"(the paper: {rp.PAPER_SEEDS}).")
     for run, why in failed or []:
         notes.append(f"`{run.key}` failed ({why}); not in the tables.")
+    if unfinished:
+        notes.append(f"The sweep was stopped with {unfinished} run(s) not finished; the tables hold the "
+                     f"{len(runs)} that were. The same command continues it.")
     trained: dict[str, int] = {}
     commits = run_commits(sweep)
     for run in runs:

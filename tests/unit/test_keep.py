@@ -1,0 +1,116 @@
+"""Kept runs (services/runs/keep.py): the compact copy a sweep commits beside its record, and what a later
+sweep makes of it."""
+
+from __future__ import annotations
+
+import gzip
+import json
+
+import numpy as np
+import pytest
+
+from services.runs import keep as kp
+from services.runs import reproduce as rp
+from services.runs import sweep as sw
+from shared import rundir
+from shared.config import load_config, replace
+from tests.unit.test_reproduce import _write_run
+
+
+def _finished_run(path, steps, cfg=None, seed=0):
+    """A finished run directory of ``steps`` training steps (a noisy log, a checkpoint, a summary)."""
+    cfg = replace(cfg or load_config("center"), **{"learner.algo": "mppi", "learner.seed": seed})
+    _write_run(path, cfg, 0.01)
+    rng = np.random.default_rng(seed)
+    r, (px, py), (ax, ay) = -1.0 + 0.1 * rng.standard_normal(steps), 0.05 * rng.standard_normal((2, steps)), \
+        rng.standard_normal((2, steps))
+    lines = [f'{{"step":{k},"reward":{r[k]:.5f},"puck_xy_m":[{px[k]:.5f},{py[k]:.5f}],"setpoint_xy_m":[0.0,0.0],'
+             f'"action":[{ax[k]:.4f},{ay[k]:.4f}],"alpha":0.1,"plan_ms":1.234'
+             + (',"fault":"cut"' if k == steps // 2 else "") + "}\n" for k in range(steps)]
+    (path / rundir.METRICS).write_text("".join(lines))
+    (path / rundir.CHECKPOINTS / "ckpt-000000010").mkdir(parents=True)
+    (path / rundir.CHECKPOINTS / "ckpt-000000010" / rundir.AGENT_FILE).write_bytes(b"x" * 1000)
+    ev = json.loads((path / rundir.EVAL).read_text())
+    rundir.write_json(path / rundir.SUMMARY, {"steps": steps, "seed": seed, "eval": ev})
+    return path
+
+
+def test_a_kept_long_run_is_small_and_draws_the_same_curves(tmp_path):
+    from services.runs import figures
+    from services.runs.report import _load_run, make_report
+
+    src = _finished_run(tmp_path / "run", 100_000)
+    dest = kp.keep_run(src, tmp_path / "kept" / "recommended" / "center-mppi" / "s0")
+    assert sorted(p.name for p in dest.iterdir()) == sorted([*kp.AS_IS, rundir.METRICS_GZ])  # no checkpoints
+    assert (dest / rundir.METRICS_GZ).stat().st_size < 200_000
+    for name in kp.AS_IS:
+        assert (dest / name).read_bytes() == (src / name).read_bytes()
+    assert not list(dest.parent.glob(".tmp-*"))
+
+    full, kept = _load_run(src), _load_run(dest)
+    assert kept["block"] == 10 and len(kept["rewards"]) == 10_000
+    assert kept["faults"] == full["faults"] == [(50_000, "cut")]  # the fault's own step, not its block's
+    assert np.mean(kept["rewards"]) == pytest.approx(np.mean(full["rewards"]), abs=1e-5)
+    assert np.mean(figures.position_reward(kept)) == pytest.approx(np.mean(figures.position_reward(full)), rel=1e-4)
+    # the reward band over seeds of a kept run and a per-step one lies on the per-step one's
+    s, m, _ = figures.band([(full["steps"], full["rewards"]), (kept["steps"], kept["rewards"])])
+    s1, m1, _ = figures.band([(full["steps"], full["rewards"])])
+    assert s.max() >= 99_990 and np.max(np.abs(m - m1)) < 0.01
+    files = {p.name for p in make_report([dest], tmp_path / "report")}
+    assert {"reward.png", "eval_paths.png", "table.md"} <= files
+
+
+
+def test_a_short_run_keeps_every_step_and_a_cut_gzip_keeps_what_came_before(tmp_path):
+    src = _finished_run(tmp_path / "run", 300)
+    dest = kp.keep_run(src, tmp_path / "kept")
+    rows = rundir.read_jsonl(dest / rundir.METRICS_GZ)
+    assert [r["step"] for r in rows] == list(range(300)) and all(r["n"] == 1 for r in rows)
+    assert [r["reward"] for r in rows] == [r["reward"] for r in rundir.read_jsonl(src / rundir.METRICS)]
+    data = (dest / rundir.METRICS_GZ).read_bytes()
+    again = kp.keep_run(src, tmp_path / "again")  # the same run kept again: the same bytes (nothing for git)
+    assert (again / rundir.METRICS_GZ).read_bytes() == data
+    (tmp_path / "cut.jsonl.gz").write_bytes(data[: len(data) // 2])
+    cut = rundir.read_jsonl(tmp_path / "cut.jsonl.gz")
+    assert 0 < len(cut) < 300 and cut == rows[: len(cut)]
+    assert gzip.decompress(data).count(b"\n") == 300
+
+
+def test_a_run_missing_a_file_is_not_kept_at_all(tmp_path):
+    src = _finished_run(tmp_path / "run", 50)
+    (src / rundir.EVAL_TRAJ).unlink()
+    with pytest.raises(OSError):
+        kp.keep_run(src, tmp_path / "kept" / "s0")
+    assert not (tmp_path / "kept" / "s0").exists() and not list((tmp_path / "kept").iterdir())
+
+
+def test_a_later_sweep_restores_kept_runs_of_its_length_and_trains_the_rest(tmp_path):
+    runs = rp.plan_runs(["recommended"], ["center-mppi"], [0, 1, 2], steps=50)
+    keep = tmp_path / "keep"
+    first = tmp_path / "first"
+    for run in runs[:2]:
+        _finished_run(run.dir(first), 50, seed=run.seed)
+    sw.note_start(first, runs[0], "abc123")
+    other = rp.plan_runs(["recommended"], ["center-mppi"], [2], steps=60)[0]
+    _finished_run(other.dir(tmp_path / "long"), 60, seed=2)
+    s1 = sw.Sweep(first, runs[:2], rp.Options(), stream=None, keep=keep)
+    sw.check_settings(keep, rp.Options().settings(), flag="--keep")  # as the sweep's run() does first
+    for run in runs[:2]:
+        s1.keep_run(run)
+    kp.keep_run(other.dir(tmp_path / "long"), runs[2].dir(keep))  # seed 2 kept with 60 steps, not the plan's 50
+
+    fresh = tmp_path / "fresh"
+    s2 = sw.Sweep(fresh, runs, rp.Options(), stream=None, keep=keep)
+    assert [state for _, state, _ in s2.plan()] == ["kept", "kept", "fresh"]
+    for run in runs[:2]:
+        s2.restore(run)
+        assert sw.inspect(run, fresh) == "done"
+        assert (run.dir(fresh) / rundir.SUMMARY).read_bytes() == (run.dir(first) / rundir.SUMMARY).read_bytes()
+    assert sw.run_commits(fresh) == {runs[0].key: ["abc123"]}  # the record still says which code trained it
+    assert [state for _, state, _ in s2.plan()] == ["done", "done", "fresh"]
+
+    _finished_run(runs[2].dir(fresh), 50, seed=2)
+    s2.keep_run(runs[2])  # a kept run of another length is another sweep's: it is not replaced
+    assert json.loads((runs[2].dir(keep) / rundir.SUMMARY).read_text())["steps"] == 60
+    with pytest.raises(rp.ReproduceError, match="--keep"):
+        sw.Sweep(tmp_path / "x", runs, rp.Options(samples=64), stream=None, keep=keep).plan()
