@@ -1,6 +1,7 @@
 """`softstewart reproduce` end to end on a tiny budget: real `train` subprocesses on the sim, the results
 page and figures it writes (into a scratch results folder), a second call that skips the finished runs,
-and a stopped sweep that keeps its runs' checkpoints."""
+the kept copies a sweep in a fresh folder reuses, and a stopped sweep that records what finished and keeps
+its runs' checkpoints."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from tests.procs import Proc, run_cli
 
 TINY = ["--seeds", "0", "--samples", "32", "--horizon", "5", "--eval-steps", "5",
         "--set", "task.eval_grid_points=7"]
+#: a kept run's files (services/runs/keep.py): no checkpoints, no logs
+KEPT_FILES = ["config.toml", "eval.json", "eval_traj.npz", "metrics.jsonl.gz", "summary.json"]
 
 
 @pytest.mark.slow
@@ -67,16 +70,38 @@ def test_reproduce_runs_two_cells_writes_the_page_and_skips_finished_runs(tmp_pa
         assert (sweep / "recommended" / c / "s0" / "summary.json").stat().st_mtime_ns == mtime
     assert json.loads((results / "records" / "reproduce.json").read_text())["runs"] == rec["runs"]
 
+    # each finished run was kept beside the record, without its checkpoints
+    kept = results / "runs" / "reproduce"
+    for c in ("center-mppi", "arbitrary-sac"):
+        assert sorted(p.name for p in (kept / "recommended" / c / "s0").iterdir()) == KEPT_FILES
+    # a later session: a fresh sweep folder, the same kept runs; nothing is trained and the page is the same
+    fresh = [a if a != str(sweep) else str(tmp_path / "fresh") for a in args]
+    r = run_cli(*fresh, "--dry-run", timeout=60, env=env)
+    assert r.returncode == 0 and r.stdout.splitlines() == [
+        "recommended/center-mppi/s0\tkept\t", "recommended/arbitrary-sac/s0\tkept\t"], r.stdout + r.stderr
+    r = run_cli(*fresh, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "restored 2 kept run(s)" in r.stderr and "0 to run" in r.stderr and "start" not in r.stderr
+    again = json.loads((results / "records" / "reproduce.json").read_text())
+    assert again["tables"] == rec["tables"] and again["runs"] == rec["runs"]
+    assert {f["path"] for f in again["figures"]} == figs
+    r = run_cli("report", str(kept / "recommended" / "arbitrary-sac" / "s0"), "--out", str(tmp_path / "report"),
+                timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert {"reward.png", "eval_paths.png", "mse_heatmap.png"} <= {p.name for p in (tmp_path / "report").iterdir()}
+
 
 @pytest.mark.slow
-def test_a_stopped_sweep_keeps_its_runs_checkpoints_and_continues_them(tmp_path):
+def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_continues_them(tmp_path):
     sweep = tmp_path / "sweep"
-    env = {"SOFTSTEWART_RESULTS_DIR": str(tmp_path / "results")}
-    args = ["reproduce", "--cells", "center-sac", "--steps", "200", "--out", str(sweep), *TINY]
+    results = tmp_path / "results"
+    env = {"SOFTSTEWART_RESULTS_DIR": str(results)}
+    args = ["reproduce", "--cells", "center-mppi,center-sac", "--steps", "200", "--out", str(sweep), *TINY]
     proc = Proc(*args, env=env, name="reproduce")
+    first = sweep / "recommended" / "center-mppi" / "s0"
     run = sweep / "recommended" / "center-sac" / "s0"
     try:
-        deadline = time.monotonic() + 180
+        deadline = time.monotonic() + 240
         while time.monotonic() < deadline and len(list(read_jsonl(run / "metrics.jsonl"))) < 20:
             time.sleep(0.2)
         assert len(list(read_jsonl(run / "metrics.jsonl"))) >= 20, proc.output()[-3000:]
@@ -85,6 +110,12 @@ def test_a_stopped_sweep_keeps_its_runs_checkpoints_and_continues_them(tmp_path)
         assert "stopping 1 run(s)" in proc.output()
     finally:
         proc.stop()
+    # the run that finished before the stop is on the page, the other one named as not finished
+    assert (first / "summary.json").is_file()
+    rec = json.loads((results / "records" / "reproduce.json").read_text())
+    assert [r["cell"] for r in rec["runs"]] == ["center-mppi"]
+    assert any("stopped with 1 run(s) not finished" in n for n in rec["notes"]), rec["notes"]
+    assert (results / "runs" / "reproduce" / "recommended" / "center-mppi" / "s0" / "metrics.jsonl.gz").is_file()
     ck = latest_checkpoint(run)
     assert ck is not None, proc.output()[-3000:]
     step = json.loads((ck / "meta.json").read_text())["step"]
@@ -93,6 +124,7 @@ def test_a_stopped_sweep_keeps_its_runs_checkpoints_and_continues_them(tmp_path)
     r = run_cli(*args, "--dry-run", timeout=60, env=env)
     assert r.returncode == 0, r.stderr
     assert f"recommended/center-sac/s0\tresume\tsoftstewart train --json --resume {run} --steps 200" in r.stdout
+    assert "recommended/center-mppi/s0\tdone\t" in r.stdout
     changed = [a if a != "32" else "64" for a in args]  # --samples 64: not what the sweep started with
     r = run_cli(*changed, "--dry-run", timeout=60, env=env)
     assert r.returncode == 2 and "started with other settings" in r.stderr
@@ -103,6 +135,9 @@ def test_a_stopped_sweep_keeps_its_runs_checkpoints_and_continues_them(tmp_path)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["resumed_from"] == step and summary["steps"] == 200
     assert [rec["step"] for rec in read_jsonl(run / "metrics.jsonl")] == list(range(200))
+    rec = json.loads((results / "records" / "reproduce.json").read_text())
+    assert [r["cell"] for r in rec["runs"]] == ["center-mppi", "center-sac"]
+    assert not any("not finished" in n for n in rec["notes"])
 
 
 @pytest.mark.parametrize(

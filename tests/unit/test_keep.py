@@ -114,3 +114,21 @@ def test_a_later_sweep_restores_kept_runs_of_its_length_and_trains_the_rest(tmp_
     assert json.loads((runs[2].dir(keep) / rundir.SUMMARY).read_text())["steps"] == 60
     with pytest.raises(rp.ReproduceError, match="--keep"):
         sw.Sweep(tmp_path / "x", runs, rp.Options(samples=64), stream=None, keep=keep).plan()
+
+
+def test_git_does_not_ignore_the_kept_runs():
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    from bench import results
+
+    if shutil.which("git") is None:
+        pytest.skip("no git")
+    repo = Path(sw.REPO)
+    kept = (results.RESULTS / "runs" / "reproduce" / "recommended" / "center-mppi" / "s0").relative_to(repo)
+    paths = [str(kept / name) for name in (*kp.AS_IS, rundir.METRICS_GZ)] + [str(kept.parents[2] / sw.SWEEP_FILE)]
+    r = subprocess.run(["git", "check-ignore", *paths], cwd=repo, capture_output=True, text=True, timeout=30)
+    if r.returncode == 128:
+        pytest.skip(f"not a git checkout: {r.stderr.strip()}")
+    assert r.returncode == 1 and r.stdout == "", f"ignored: {r.stdout}"
