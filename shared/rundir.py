@@ -90,6 +90,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Rename the complete directory ``tmp`` over ``final``; the old one goes only once the new one is in place."""
+    if final.exists():
+        old = final.with_name(f".old-{final.name}")
+        if old.exists():
+            shutil.rmtree(old)
+        final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old)
+    else:
+        tmp.rename(final)
+    _fsync_dir(final.parent)
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | Path) -> Iterator[IO[bytes]]:
     """A binary file that appears at ``path`` only when the block ends without an error.
@@ -411,16 +425,7 @@ def save_checkpoint(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     final = root / name
-    if final.exists():
-        old = root / f".old-{name}"
-        if old.exists():
-            shutil.rmtree(old)
-        final.rename(old)
-        tmp.rename(final)
-        shutil.rmtree(old)
-    else:
-        tmp.rename(final)
-    _fsync_dir(root)
+    replace_dir(tmp, final)
     atomic_write(root / LATEST, name + "\n")
     for stale in checkpoint_dirs(owner)[:-keep]:
         shutil.rmtree(stale, ignore_errors=True)

@@ -110,20 +110,6 @@ def _position_terms(run_dir: Path, rows: list[dict]) -> list[float]:
     return np.asarray(reward(puck, zeros, sp, zeros, cfg.reward), float).reshape(-1).tolist()
 
 
-def _replace_dir(tmp: Path, final: Path) -> None:
-    """Rename the complete ``tmp`` over ``final``; the old one goes only once the new one is in place."""
-    if final.exists():
-        old = final.with_name(f".old-{final.name}")
-        if old.exists():
-            shutil.rmtree(old)
-        final.rename(old)
-        tmp.rename(final)
-        shutil.rmtree(old)
-    else:
-        tmp.rename(final)
-    rundir._fsync_dir(final.parent)
-
-
 def _copy_into(dest: Path, fill) -> Path:
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -133,7 +119,7 @@ def _copy_into(dest: Path, fill) -> Path:
     tmp.mkdir()
     try:
         fill(tmp)
-        _replace_dir(tmp, dest)
+        rundir.replace_dir(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
