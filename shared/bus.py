@@ -158,7 +158,12 @@ class Publisher(Generic[M]):
         self._clock = clock
         self._lock = threading.Lock()
 
-    def put(self, msg: M) -> M:
+    def put(self, msg: M, seal: Callable[[M], M] | None = None) -> M:
+        """Publish ``msg`` (``seq`` and ``stamp_ns`` filled in when 0) and return what went out.
+
+        ``seal`` (optional) maps the filled-in message to the one sent, such as ``shared.runkey.seal``
+        with the run's key: it runs after ``seq`` is set, so a MAC it adds covers the sequence number.
+        """
         if not isinstance(msg, self.topic.type):
             raise TypeError(f"topic {self.topic.name} carries {self.topic.type.__name__}, got {type(msg).__name__}")
         with self._lock:
@@ -170,6 +175,8 @@ class Publisher(Generic[M]):
                 fields["stamp_ns"] = self._clock()
             if fields:
                 msg = msgspec.structs.replace(msg, **fields)
+            if seal is not None:
+                msg = seal(msg)
             self._pub.put(self._enc.encode(msg))
         return msg
 

@@ -17,6 +17,7 @@ and, for a run on the bus (the supervisor's records and the learner service)::
     learner.jsonl      the learner's periodic stats
     eval_<k>.json      each evaluation (eval.json is the last)
     learner/           the learner service's own: config.toml and checkpoints/ as above
+    run.key            the run key agreed with its learner (shared.runkey), readable by the owner only
 
 Every file is written so that a crash at any moment leaves the old or the new
 version, never half of one: whole files go to a temporary sibling, are fsynced
@@ -49,6 +50,7 @@ EVENTS = "events.jsonl"
 TRANSITIONS = "transitions.jsonl"
 LEARNER_LOG = "learner.jsonl"
 EVAL = "eval.json"
+RUN_KEY = "run.key"
 EVAL_TRAJ = "eval_traj.npz"
 SUMMARY = "summary.json"
 CHECKPOINTS = "checkpoints"
@@ -85,16 +87,22 @@ def _fsync_dir(path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_open(path: str | Path) -> Iterator[IO[bytes]]:
+def atomic_open(path: str | Path, mode: int | None = None) -> Iterator[IO[bytes]]:
     """A binary file that appears at ``path`` only when the block ends without an error.
 
     Written to ``path.tmp``, fsynced and renamed over ``path``: readers see the old
     file or the new one, never half; on an error the temporary file is removed.
+    ``mode`` (say 0o600): the file is created with these permissions before a byte is in it.
     """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
+        if mode is not None:
+            tmp.unlink(missing_ok=True)  # a leftover could have wider permissions: make it afresh
+            f = os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode), "wb")
+        else:
+            f = open(tmp, "wb")
+        with f:
             yield f
             f.flush()
             os.fsync(f.fileno())
@@ -105,11 +113,37 @@ def atomic_open(path: str | Path) -> Iterator[IO[bytes]]:
     _fsync_dir(path.parent)
 
 
-def atomic_write(path: str | Path, data: bytes | str) -> Path:
+def atomic_write(path: str | Path, data: bytes | str, mode: int | None = None) -> Path:
     """Write ``data`` to ``path`` all at once (see ``atomic_open``)."""
-    with atomic_open(path) as f:
+    with atomic_open(path, mode) as f:
         f.write(data.encode() if isinstance(data, str) else data)
     return Path(path)
+
+
+def write_run_key(run_dir: str | Path, learner: str, key: bytes) -> Path:
+    """Keep the run's key (and the learner it was agreed with) where a supervisor that continues the run
+    finds it; only the owner may read it, since whoever reads it can seal commands as the learner."""
+    return atomic_write(Path(run_dir) / RUN_KEY, json.dumps({"learner": learner, "key": key.hex()}), mode=0o600)
+
+
+def read_run_key(run_dir: str | Path) -> tuple[str, bytes] | None:
+    """(learner, key) kept by ``write_run_key``, or None when there is none; a RunDirError if it is damaged."""
+    path = Path(run_dir) / RUN_KEY
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        learner, key = d["learner"], bytes.fromhex(d["key"])
+        if not isinstance(learner, str) or not learner or len(key) != 32:
+            raise ValueError("no learner, or a key that is not 32 bytes")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunDirError(f"{path} is unreadable: {e}") from None
+    return learner, key
+
+
+def remove_run_key(run_dir: str | Path) -> None:
+    """The run's learner offers no key (an older one): a key kept from before no longer applies."""
+    (Path(run_dir) / RUN_KEY).unlink(missing_ok=True)
 
 
 def clean(x: Any) -> Any:

@@ -51,7 +51,7 @@ class Detections(Msg, tag="detections.v1"):
     plate_to_px: tuple[float, ...] = ()
 
 
-class Command(Msg, tag="command.v1"):
+class _CommandFields(Msg, tag="command.v1"):
     """Roll/pitch command in [-1, 1]^2 (learner or teleop → actuation)."""
 
     action: tuple[float, float] = (0.0, 0.0)  # [Phi, Theta], normalised roll and pitch
@@ -60,6 +60,17 @@ class Command(Msg, tag="command.v1"):
     state_capture_ns: int = 0  # capture stamp of that state, for end-to-end latency
     run_id: str = ""  # the run the learner acts for ("" from teleop and other operator tools)
     sender: str = ""  # the learner's session identity (its zenoh session id), fixed for its life
+
+
+class Command(_CommandFields, tag="command.v1", kw_only=True):
+    """Roll/pitch command in [-1, 1]^2 (learner or teleop → actuation).
+
+    ``mac`` came after the first version, so (as in Schedule) it sits after ``seq`` and ``stamp_ns`` at
+    the end of the wire array: an older peer's Command decodes with ``mac=""``, and an older peer reads
+    ours as before.
+    """
+
+    mac: str = ""  # HMAC of every field but stamp_ns under the run's key (shared.runkey); "" when unsealed
 
 
 class Setpoint(Msg, tag="setpoint.v1"):

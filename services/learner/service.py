@@ -27,8 +27,9 @@ agents (sac, pd), whose ``act`` reads the very networks ``update`` changes,
 call; the deadline misses in LearnerStats show what that costs.
 
 A run is announced by the supervisor's Schedule (run id); the learner asks the
-supervisor for that run's config (``{"op": "config"}`` on its queryable), builds
-the agent, and checkpoints it into ``<runs_dir>/<run_id>/learner/checkpoints/``
+supervisor for that run's config (``{"op": "config"}`` on its queryable, with a
+fresh Diffie-Hellman public that agrees the run key every Command of the run is
+sealed with: ``shared.runkey``), builds the agent, and checkpoints it into ``<runs_dir>/<run_id>/learner/checkpoints/``
 (``shared.rundir``'s one checkpoint scheme) every ``learner.checkpoint_every_steps``
 transitions and on SIGTERM. ``--resume DIR`` loads the newest such checkpoint
 (DIR: the run directory, its ``learner/``, or one checkpoint) and continues that run.
@@ -60,7 +61,7 @@ from typing import Any
 import numpy as np
 
 from services.learner.random_tilt import RandomTilt
-from shared import rundir
+from shared import rundir, runkey
 from shared import schemas as s
 from shared.config import MODEL_BASED_ALGOS, Config, load_config, replace, to_toml
 from shared.observation import observation, usable
@@ -274,6 +275,7 @@ class LearnerService:
         self.agent = None
         self.run_cfg: Config | None = None
         self.run_id: str | None = None
+        self.run_key: bytes | None = None  # agreed with the supervisor for run_id: every Command is sealed with it
         self.ckpt_dir: Path | None = None
         self.agent_lock = threading.Lock()
         self._snapshot = False
@@ -305,15 +307,18 @@ class LearnerService:
         self._guard = None  # a budget-sized run's DeadlineGuard
 
     # -- agent per run ------------------------------------------------------------------------
-    def _fetch_run_config(self, run_id: str) -> Config:
+    def _fetch_run_config(self, run_id: str) -> tuple[Config, bytes | None]:
+        """The run's config from the supervisor, and the run key agreed with it on the way (a fresh
+        Diffie-Hellman each time; None from an older supervisor, which answers no ``dh``)."""
         from shared.bus import BusError, request
         from shared.topics import query_key
 
+        pair = runkey.KeyPair()
         try:
             rep = request(
                 self.session,
                 query_key(self.rig),
-                {"op": "config", "run_id": run_id, "learner": self.identity},
+                {"op": "config", "run_id": run_id, "learner": self.identity, "dh": pair.public},
             )
         except BusError as e:
             raise LearnerError(f"cannot get the config of run {run_id} from the supervisor: {e}") from None
@@ -322,10 +327,16 @@ class LearnerService:
         if rep.get("run_id") != run_id or not rep.get("current"):
             # a Schedule naming a run the supervisor is not running (forged, or stale): keep what we have
             raise LearnerError(f"the supervisor is not running run {run_id}: its Schedule is ignored")
+        key = None
+        if rep.get("dh") is not None:
+            try:
+                key = runkey.derive(pair, rep["dh"], run_id, self.identity)
+            except ValueError as e:
+                raise LearnerError(f"the supervisor's run key offer is unusable: {e}") from None
         tmp = Path(self._ckpt_root(run_id)) / rundir.CONFIG
         tmp.parent.mkdir(parents=True, exist_ok=True)
         rundir.atomic_write(tmp, rep["toml"])
-        return load_config(path=tmp)
+        return load_config(path=tmp), key
 
     def _ckpt_root(self, run_id: str) -> Path:
         return checkpoint_dir_for(self.cfg, run_id)
@@ -376,7 +387,7 @@ class LearnerService:
         meta, ckpt = self._resume_meta, self._resume_ckpt
         # raises LearnerError (the current agent is kept); also makes this learner the run's, to the
         # supervisor, when it resumes from a checkpoint
-        fetched = self._fetch_run_config(run_id)
+        fetched, key = self._fetch_run_config(run_id)
         self._close_run()
         auto = False
         if meta is None:
@@ -441,6 +452,7 @@ class LearnerService:
             self.tilt = tilt
         self.run_cfg = cfg
         self.run_id = run_id
+        self.run_key = key
         self._snapshot = getattr(agent, "name", "") in MODEL_BASED_ALGOS  # they plan through a weight snapshot
         if self._snapshot and cfg.learner.samples == 0:
             from services.learner.budget import DeadlineGuard
@@ -508,6 +520,7 @@ class LearnerService:
                           "from the last one and the run's records", self.run_id, e)
         self.agent = None
         self.run_id = None
+        self.run_key = None
 
     # -- training thread ----------------------------------------------------------------------
     def _drain(self) -> int:
@@ -681,6 +694,7 @@ class LearnerService:
             return
         if not d.random_tilt:  # the latency figures are the planner's
             self.stats.add_plan((time.perf_counter() - t0) * 1e3)
+        key = self.run_key
         cmd = self.pub_cmd.put(
             s.Command(
                 action=(float(a[0]), float(a[1])),
@@ -689,7 +703,8 @@ class LearnerService:
                 state_capture_ns=state.capture_stamp_ns,
                 run_id=self.run_id or "",
                 sender=self.identity,
-            )
+            ),
+            seal=None if key is None else (lambda c: runkey.seal(key, c)),
         )
         self.sent.append((cmd, d.obs.tolist(), sched.phase))
         missed = self.clock.now_ns() > deadline_ns

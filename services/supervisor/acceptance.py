@@ -6,7 +6,11 @@ that fetched the run's config (``Command.sender``; the first sender with the
 right run id when no learner has fetched it since this supervisor started),
 a ``seq`` above the last one counted from that learner (and not further above
 it than the learner could have counted since: ``shared.sequence``), and a finite action
-inside [-1, 1]². Everything else is rejected, counted by kind, and reported.
+inside [-1, 1]². Once the learner has agreed a run key with the supervisor
+(``shared.runkey``, when it fetched the config), a Command must also carry
+that key's MAC: a copy of the learner's identity and run id by anyone else
+fails there (kind ``mac``) and uses up none of the learner's sequence.
+Everything else is rejected, counted by kind, and reported.
 
 A liveliness token proves only that some session declared it; a service whose
 traffic (the learner's LearnerStats and Commands) has been silent for
@@ -20,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 
+from shared import runkey
 from shared.sequence import SeqTracker
 
 TRAFFIC_BACKED = ("learner",)  # services whose liveliness must be backed by their messages
@@ -28,16 +33,18 @@ TRAFFIC_BACKED = ("learner",)  # services whose liveliness must be backed by the
 
 
 class StepGate:
-    def __init__(self, run_id: str, learner: str = ""):
+    def __init__(self, run_id: str, learner: str = "", key: bytes | None = None):
         self.run_id = run_id
         self.learner = learner  # "" until a learner fetches the config or (first use) sends a command
+        self.key = key  # the run key agreed with that learner; None: an older learner, its commands unsealed
         self._seqs = SeqTracker()
         self.rejected: dict[str, int] = {}
         self.counted = 0
 
-    def bind(self, learner: str) -> str:
-        """The learner that fetched the run's config drives it from now on; returns the previous one."""
-        prev, self.learner = self.learner, learner
+    def bind(self, learner: str, key: bytes | None = None) -> str:
+        """The learner that fetched the run's config (with the key agreed with it, None when it offered
+        none) drives it from now on; returns the previous one."""
+        prev, self.learner, self.key = self.learner, learner, key
         return prev
 
     def _reject(self, kind: str, why: str) -> str:
@@ -59,6 +66,8 @@ class StepGate:
             return self._reject("nan", f"a non-finite action {tuple(a)}")
         if any(abs(v) > 1.0 for v in a):
             return self._reject("range", f"an action {tuple(a)} outside [-1, 1]²")
+        if self.key is not None and not runkey.verify(self.key, cmd):
+            return self._reject("mac", "a command without the run key's MAC: not from the run's learner")
         now = time.monotonic() if now_s is None else now_s
         if why := self._seqs.problem(cmd.sender, cmd.seq, now):
             return self._reject("seq", why)

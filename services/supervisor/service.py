@@ -6,7 +6,9 @@ this order every few milliseconds:
 
 1. answer requests on the queryable ``softstewart/<rig>/supervisor/rpc``
    (JSON ``{"op": ...}``: start, status, pause, resume, stop, eval, fault,
-   config, services), each with a reply ``{"ok": bool, ...}``;
+   config, services), each with a reply ``{"ok": bool, ...}``; a learner's
+   ``config`` with a Diffie-Hellman public (``dh``) agrees the run key its
+   Commands are sealed with (``shared.runkey``);
 2. turn liveliness changes of the watched services into pause/resume;
 3. count one control step per learner Command (while training or
    evaluating) and apply what the schedule asks at that step: a new setpoint,
@@ -397,16 +399,7 @@ class SupervisorService:
             return {"recovered": 0, "learner": f"no answer: {e}"}
         if not isinstance(rep, dict) or not rep.get("ok"):
             return {"recovered": 0, "learner": f"refused: {rep.get('error') if isinstance(rep, dict) else rep}"}
-        cmds = rep.get("commands") or []
-        sender = rep.get("sender")
-        if isinstance(sender, str) and sender and all(
-            isinstance(c, dict) and isinstance(c.get("command"), dict) and c["command"].get("sender") == sender
-            and c["command"].get("run_id") == run_id for c in cmds
-        ):
-            # the learner that answers for the run (and whose held commands are its own) drives it: bound now,
-            # before a command of any other sender could be trusted on first use by this restarted supervisor
-            self.step_gate.bind(sender[:64])
-        n = bad = 0
+        held, bad = [], 0
         for item in rep.get("commands") or []:
             try:
                 cmd = msgspec.convert(item["command"], s.Command)
@@ -416,7 +409,15 @@ class SupervisorService:
             except (KeyError, TypeError, ValueError, msgspec.ValidationError):
                 bad += 1
                 continue
-            n += self._on_step(cmd, obs=obs)
+            held.append((cmd, obs))
+        sender = rep.get("sender")
+        if (self.step_gate.key is None and isinstance(sender, str) and sender
+                and all(c.sender == sender and c.run_id == run_id for c, _ in held)):
+            # the learner that answers for the run (and whose held commands are its own) drives it: bound now,
+            # before a command of any other sender could be trusted on first use by this restarted supervisor.
+            # A keyed run's learner is the one its kept key names, and its held commands must carry that MAC.
+            self.step_gate.bind(sender[:64])
+        n = sum(self._on_step(cmd, obs=obs) for cmd, obs in held)
         return {"recovered": n, "malformed": bad, "complete": bool(rep.get("complete"))}
 
     def _rejected(self, why: str) -> None:
@@ -596,14 +597,10 @@ class SupervisorService:
             if self.run is not None and rid in (None, self.run.run_id):
                 current = self.run.phase not in ("stopped", "idle")
                 learner = req.get("learner")
+                rep = {"run_id": self.run.run_id, "toml": to_toml(self.run.cfg), "current": current}
                 if current and isinstance(learner, str) and learner and self.step_gate is not None:
-                    prev = self.step_gate.bind(learner[:64])
-                    if prev and prev != learner:
-                        self.pub_alert.put(s.Alert(source="supervisor", level="warning",
-                                                   message=f"run {self.run.run_id}: its learner is now {learner} "
-                                                           f"(was {prev}); commands from {prev} no longer count"))
-                    self._next_publish = 0.0  # actuation learns the new identity from the next Schedule
-                return {"run_id": self.run.run_id, "toml": to_toml(self.run.cfg), "current": current}
+                    rep.update(self._bind_learner(learner[:64], req.get("dh")))
+                return rep
             if rid:
                 check_run_id(rid)
                 p = self.run_dir(rid) / "config.toml"
@@ -626,6 +623,35 @@ class SupervisorService:
             }
         raise RequestError(f"unknown op {op!r}; one of start, status, pause, resume, stop, eval, fault, config, "
                            "services")
+
+    def _bind_learner(self, learner: str, dh) -> dict:
+        """The learner that fetched the config drives the run from now on; with a Diffie-Hellman public
+        (``dh``) from it, under a fresh run key (kept in the run directory for a supervisor that continues
+        the run), and the answer carries this side's public. An older learner sends none: unsealed."""
+        from shared import runkey
+
+        run = self.run
+        key = None
+        out: dict[str, Any] = {}
+        if dh is not None:
+            pair = runkey.KeyPair()
+            try:
+                key = runkey.derive(pair, dh, run.run_id, learner)
+            except ValueError as e:
+                raise RequestError(f"bad dh: {e}") from None
+            out["dh"] = pair.public
+        # kept before it counts: a key that a restarted supervisor could not find would leave the run unchecked
+        if key is not None:
+            rundir.write_run_key(self.run_dir(run.run_id), learner, key)
+        else:
+            rundir.remove_run_key(self.run_dir(run.run_id))
+        prev = self.step_gate.bind(learner, key)
+        if prev and prev != learner:
+            self.pub_alert.put(s.Alert(source="supervisor", level="warning",
+                                       message=f"run {run.run_id}: its learner is now {learner} "
+                                               f"(was {prev}); commands from {prev} no longer count"))
+        self._next_publish = 0.0  # actuation learns the new identity from the next Schedule
+        return out
 
     def _continue(self, req: dict) -> dict:
         """Continue a recorded run (its supervisor died): same config, step counts from its records."""
@@ -666,7 +692,13 @@ class SupervisorService:
         self._close_recorder()
         self.run, self.recorder = run, recorder
         self._disk_held = False
-        self.step_gate = StepGate(run.run_id)
+        # a run continued after this supervisor's predecessor died keeps checking its learner's key
+        try:
+            kept = rundir.read_run_key(self.run_dir(run.run_id))
+        except rundir.RunDirError as e:
+            log.warning("run %s: %s; its learner is bound again when it fetches the config", run.run_id, e)
+            kept = None
+        self.step_gate = StepGate(run.run_id, *(kept or ()))
         self.assembler = TransitionAssembler(cfg.reward)
         self._pending_fault_step = {}
         # services already missing pause the run from its first step

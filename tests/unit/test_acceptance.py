@@ -55,3 +55,23 @@ def test_a_liveliness_token_without_traffic_is_not_alive():
     assert traffic_alive(alive, since, {}, 2.5, window_s=2.0) == {"sim"}  # a forged token, no messages
     assert traffic_alive(alive, since, {"learner": 2.0}, 2.5, window_s=2.0) == {"learner", "sim"}
     assert traffic_alive(alive, since, {"learner": 2.0}, 4.5, window_s=2.0) == {"sim"}  # the learner died
+
+
+def test_with_a_run_key_a_copied_identity_without_the_mac_is_no_step_and_uses_no_seq():
+    from shared import runkey
+
+    key = runkey.derive(runkey.KeyPair(), runkey.KeyPair().public, "r", "L")
+    g = StepGate("r", learner="L", key=key)
+    assert g.admit(runkey.seal(key, _c(1)), now_s=0.0) == ""
+    # the learner's identity, run id and a fresh seq, copied off the bus: no MAC, or a made-up one
+    assert "MAC" in g.admit(_c(2), now_s=0.1)
+    assert "MAC" in g.admit(s.Command(**{**{f: getattr(_c(3), f) for f in s.Command.__struct_fields__},
+                                          "mac": "00" * runkey.MAC_BYTES}), now_s=0.1)
+    other = runkey.derive(runkey.KeyPair(), runkey.KeyPair().public, "r", "L")
+    assert "MAC" in g.admit(runkey.seal(other, _c(4)), now_s=0.1)  # sealed under someone else's key
+    assert g.rejected == {"mac": 3}
+    # none of them used up a seq: the learner's own next command (seq 2) is its step
+    assert g.admit(runkey.seal(key, _c(2)), now_s=0.2) == "" and g.counted == 2
+    # a new learner binding without a key (an older one) sends unsealed commands again
+    g.bind("B")
+    assert g.key is None and g.admit(_c(1, sender="B"), now_s=0.3) == ""
