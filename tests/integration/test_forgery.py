@@ -69,3 +69,62 @@ def test_forged_commands_schedules_and_liveliness_do_no_harm(router, procs, tmp_
         token.undeclare()
         for x in (sched, cmd, fake_sched):
             x.close()
+
+
+COPIED = (0.234568, -0.345679)  # the copier's action: no controller writes exactly this
+
+
+def _copy_the_learner(s, cmds, n: int) -> int:
+    """Publish ``n`` Commands that copy the newest sniffed learner Command's sender, run id and state with
+    the next seqs (what a passive listener on the bus can do); how many went out."""
+    import msgspec
+
+    from shared import schemas as sc
+    from shared.topics import topic
+
+    real = cmds.wait_next(3.0)
+    assert real is not None and real.mac, real  # the learner seals its commands
+    key = topic("command").key("sim")
+    for k in range(n):
+        s.put(key, msgspec.msgpack.encode(sc.Command(
+            seq=real.seq + 1 + k, action=COPIED, source="learner", state_seq=real.state_seq,
+            state_capture_ns=real.state_capture_ns, run_id=real.run_id, sender=real.sender,
+            mac=real.mac if k % 2 else "")))  # unsealed, or with the MAC of another command
+    return n
+
+
+def test_a_copy_of_the_learners_identity_is_no_step_even_after_a_supervisor_restart(router, procs, tmp_path):
+    from shared.bus import Subscriber, open_session
+    from shared.rundir import RUN_KEY, read_jsonl
+
+    start_supervised_pd_stack(procs, router, tmp_path)
+    sup = next(p for p in procs.items if p.name == "supervisor")
+    with open_session(connect=[router]) as s:
+        supervisor = SupervisorClient(s, procs)
+        supervisor.wait(lambda st: st["state"] == "idle", 30, "the supervisor")
+        assert supervisor.request({"op": "start", "algo": "pd", "run_id": "c"})["ok"]
+        supervisor.wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
+        cmds = Subscriber(s, "command", "sim")
+        assert (tmp_path / "c" / RUN_KEY).stat().st_mode & 0o777 == 0o600
+        sent = _copy_the_learner(s, cmds, 20)
+        time.sleep(1.0)
+        st = supervisor.status()
+        assert st["rejected"].get("mac", 0) >= sent, st["rejected"]
+        supervisor.wait(lambda x: x["step"] > st["step"] + 5, 20, "the learner's steps after the copies")
+        # the supervisor dies; the next one continues the run with the key it finds in the run directory
+        sup.signal(9)
+        sup.wait(10)
+        procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor2")
+        st = supervisor.wait(lambda x: x.get("run_id") == "c" and x["state"] == "train", 60, "the continued run")
+        supervisor.wait(lambda x: x["step"] >= st["step"] + 5, 30, "the learner's steps on the continued run")
+        sent = _copy_the_learner(s, cmds, 20)
+        time.sleep(1.0)
+        st = supervisor.status()
+        assert st["rejected"].get("mac", 0) >= sent, st["rejected"]
+        supervisor.wait(lambda x: x["step"] > st["step"] + 5, 20, "the learner's steps after the copies")
+        supervisor.request({"op": "stop"})
+        cmds.close()
+    rows = read_jsonl(tmp_path / "c" / "transitions.jsonl")
+    assert not [r["step"] for r in rows if tuple(round(v, 6) for v in r["action"]) == COPIED]
+    steps = [r["step"] for r in rows]
+    assert steps == list(range(steps[0], steps[-1] + 1))
