@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.timeout(150)]
 
 
 def test_fuzzing_the_run_topics_accepts_no_forged_step_and_kills_no_service(router, procs, tmp_path):
-    from bench.bench_chaos import SUBSCRIBED, hostile, malformed
+    from bench.bench_chaos import COPIED_ACTION, FORGED_ACTION, SUBSCRIBED, hostile, malformed
     from shared.bus import Subscriber, open_session, request
     from shared.topics import query_key, topic
 
@@ -76,3 +76,6 @@ def test_fuzzing_the_run_topics_accepts_no_forged_step_and_kills_no_service(rout
         assert sup.alive() and learner.alive() and rig.alive()
         rows = [json.loads(x) for x in (tmp_path / "z" / "transitions.jsonl").read_text().splitlines()]
         assert all(all(v is not None and math.isfinite(v) and abs(v) <= 1 for v in r["action"]) for r in rows)
+        # not even the hostile commands that copy the learner's identity: they lack the run key's MAC
+        marked = [tuple(round(v, 6) for v in r["action"]) for r in rows]
+        assert copied and COPIED_ACTION not in marked and FORGED_ACTION not in marked
