@@ -11,18 +11,21 @@ the run under an identity of its own all the while (a distinctive action, so its
 * kills it while the run trains and measures the **time to a safe plate after its death** (its exit:
   SIGTERM lets it finish its work first, and that time is reported apart): for actuation, whether
   all six servos report their bus watchdog fired 200 ms after its death (read once over the servo
-  link with dynamixel-sdk, as any packet feeds the watchdog: they stopped by themselves); for the others, until actuation's telemetry says it holds the
-  plate level (commands stopped or state went invalid), or the run pauses (supervisor: the
-  learner holds once the Schedule goes stale, and actuation levels);
+  link with dynamixel-sdk, as any packet feeds the watchdog: they stopped by themselves); for the
+  router, until the six servos' goals (read over the servo link, beside actuation, which loses the
+  chain's liveliness and its commands with the router and holds level) are level or their torque
+  is off; for the sim (the plant and the servo bus), until actuation says over the bus, by its
+  telemetry or an alert, that it holds level or has turned the torque off; for the others, until
+  actuation's telemetry says it holds the plate level (commands stopped or state went invalid),
+  or the run pauses (supervisor: the learner holds once the Schedule goes stale, and actuation
+  levels);
 * restarts it (the learner with ``--resume``, the supervisor with ``run start --resume``, the router
   on the same endpoint) and measures the **time to resume** (the run's step count advancing again);
 * reads the run's ``transitions.jsonl`` around the kill: **steps lost** (gaps in its step numbers),
   **steps duplicated** (a step number twice) and **forged steps accepted** (rows with the forger's
   action).
 
-The router's death leaves nothing to watch the plate through: its time to a safe plate is left
-out (null), the safety there is actuation's own command watchdog (tests/integration). The sim's
-death is the rig's: nothing is left to be made safe, only resumed. The launcher (``just up``) is
+The launcher (``just up``) is
 tried on a stack of its own: SIGTERM stops its services (actuation turns the torque off on its way
 out: the time to a safe plate is the time until actuation has exited), and ``up`` again continues
 the run; SIGKILL leaves its services running on (the plate never unsafe), and ``down`` then ``up``
@@ -31,7 +34,9 @@ continues the run.
 First it fuzzes every topic a service subscribes to with ``--fuzz-count`` malformed payloads (random
 bytes, truncated and wrong-type encodings) and ``--fuzz`` decodable-but-hostile ones (NaN and
 huge values, forged run ids and identities, replayed sequence numbers), and reports the
-**forged steps accepted** (steps the supervisor counted beyond the learner's own commands),
+**forged steps accepted** (steps the supervisor counted beyond the learner's own commands; the
+hostile Commands that copy the learner's identity string are counted apart, and lacking the run
+key's MAC (``shared.runkey``) they should be none),
 commands actuation refused, whether every service is still alive, and every service's RSS before
 and after, ``--fuzz-rounds`` times in a row: memory that grows in the first round only is a
 high-water mark (allocator arenas, queues at their bound), memory that grows every round a leak.
@@ -77,9 +82,10 @@ SUBSCRIBED = {
 OPERATOR_TOPICS = ("fault", "release")  # orders, not data: malformed payloads only
 SAFE_WITHIN_S = 0.2  # the issue's bound for a safe plate after a service dies
 FORGED_ACTION = (0.123457, -0.654321)  # no controller writes exactly this: a forged row is found by it
-# the same for forgeries that copy the learner's own identity string: only the router's access control
-# (issue "Ready for the real rig") can tell those from the learner, so they are counted apart
+# the same for forgeries that copy the learner's own identity string: they lack the run key's MAC
+# (shared.runkey), so none should count; they are counted apart, as the one forgery a plain sender check missed
 COPIED_ACTION = (0.234568, -0.345679)
+SAFE_WAIT_S = 5.0  # how long a kill trial watches for a safe plate
 
 
 # -- payloads (pure) ---------------------------------------------------------------------------------
@@ -260,6 +266,47 @@ def watchdogs_fired(link: Path) -> bool:
         port.closePort()
 
 
+def level_goal_ticks() -> tuple[int, ...]:
+    """The six goals of a level plate under the config the stack's actuation runs with (the default)."""
+    from services.actuation.chain import CommandChain
+    from shared.config import load_config
+
+    cfg = load_config()
+    return tuple(int(v) for v in CommandChain(cfg.actuation, cfg.geometry).level_ticks())
+
+
+def plate_safe_on_link(bus, level: tuple[int, ...]) -> bool:
+    """One sync read of the six servos' torque and goal, beside actuation on the same link: all goals level, or
+    torque off on all. Its reply and actuation's are told apart by length (each side skips the other's), so a
+    read lost to the other side is a False here and at most one failed read there."""
+    from services.actuation.servo_bus import ADDR_GOAL_POSITION, ADDR_TORQUE_ENABLE, ServoBusError
+
+    n = ADDR_GOAL_POSITION + 4 - ADDR_TORQUE_ENABLE
+    try:
+        block = bus._sync_read("bench", ADDR_TORQUE_ENABLE, n)
+    except (ServoBusError, OSError):  # a lost reply, or the link hung up
+        bus._port.is_using = False
+        return False
+    torque = [block[i][0] for i in bus.ids]
+    goals = tuple(int.from_bytes(block[i][n - 4:], "little", signed=True) for i in bus.ids)
+    return not any(torque) or goals == level
+
+
+def actuation_says_safe(seen: list, t0: float) -> tuple[float, str] | None:
+    """When (arrival) and how actuation first said, after ``t0``, that it holds level or turned the torque off:
+    telemetry with ``holding_level``, or its alert (once the servo bus went with the sim, no telemetry read
+    succeeds); None if it has not."""
+    for t, m in list(seen):
+        if t < t0:
+            continue
+        if isinstance(m, s.ServoTelemetry) and m.holding_level:
+            return t, "telemetry: holding level"
+        if isinstance(m, s.Alert) and m.source == "actuation" and ("holding level" in m.message
+                                                                   or "torque off" in m.message):
+            return t, "alert: " + m.message.split(" (")[0][:80]  # without its detail (a path of this machine)
+    return None
+
+
 def steps_lost_and_duplicated(steps: list[int]) -> tuple[int, int]:
     """Gaps (step numbers missing between the first and the last) and repeats in a run's step numbers."""
     if not steps:
@@ -330,6 +377,19 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
         return {"service": name, "signal": signal.Signals(sig).name, "error": "the run was not training"}
     from_step = int(st0["step"])
     out: dict = {"service": name, "signal": signal.Signals(sig).name}
+    link_bus = None
+    if name == "router":  # opened before the kill: the time to open it is not the plate's
+        from services.actuation.servo_bus import DynamixelServoBus
+
+        link_bus = DynamixelServoBus(str(stack.link))
+        level = level_goal_ticks()
+    seen: list = []  # (arrival, telemetry or alert): what actuation says once the sim has died
+    said = []
+    if name == "sim":
+        from shared.bus import Subscriber
+
+        said = [Subscriber(session, tp, "sim", on_msg=lambda m: seen.append((time.monotonic(), m)))
+                for tp in ("telemetry", "alert")]
     with Forger(session, "chaos") as forger:
         time.sleep(1.0)  # the forger at work on a healthy run first
         t_kill = time.monotonic()
@@ -349,11 +409,22 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
             out["servos_stopped_by_watchdog_within_s"] = SAFE_WITHIN_S if watchdogs_fired(stack.link) else None
             out["time_to_safe_plate_s"] = SAFE_WITHIN_S if out["servos_stopped_by_watchdog_within_s"] else None
         elif name == "router":
-            out["time_to_safe_plate_s"] = None  # nothing to watch it through: actuation's command watchdog
+            # the bus is gone, so the servos are read over their own link: level goals, or torque off
+            try:
+                safe = wait(lambda: plate_safe_on_link(link_bus, level), SAFE_WAIT_S, poll_s=0.005)
+            finally:
+                link_bus.close()
+            out["time_to_safe_plate_s"] = round(time.monotonic() - t_dead, 3) if safe else None
         elif name == "sim":
-            out["time_to_safe_plate_s"] = None  # the sim is the rig: no plate left to make safe
+            # the plant and its servo bus are gone; the bus is not: actuation says it holds or faulted (perhaps
+            # while the sim was still exiting: then the plate was safe at its death)
+            said_safe = wait(lambda: actuation_says_safe(seen, t_kill), SAFE_WAIT_S, poll_s=0.005)
+            out["time_to_safe_plate_s"] = round(max(0.0, said_safe[0] - t_dead), 3) if said_safe else None
+            out["safe_said_by"] = said_safe[1] if said_safe else None
+            for x in said:
+                x.close()
         else:
-            safe = wait(lambda: (m := tel.latest(max_age_s=0.3)) is not None and m.holding_level, 5)
+            safe = wait(lambda: (m := tel.latest(max_age_s=0.3)) is not None and m.holding_level, SAFE_WAIT_S)
             out["time_to_safe_plate_s"] = round(time.monotonic() - t_dead, 3) if safe else None
         step_dead = status(session).get("step") if name not in ("supervisor", "router") else None
         step_dead = int(step_dead if step_dead is not None else st0["step"])
@@ -626,10 +697,13 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
                f"per fuzz round, {a.fuzz_rounds} round(s)")
     if result["soak"]:
         setting += f"; a soak of {result['soak']['seconds']:g} s ({result['soak']['steps']} steps)"
-    setting += (f". Whole bench {result['seconds']:g} s. Safe plate: for actuation, 0.2 if all six servos' bus "
-                "watchdogs had fired 200 ms after the kill (read over the servo link), — if not; router and sim, not "
-                "observable (—); the others, until actuation's telemetry said it holds level. Steps lost/duplicated and "
-                "forgeries from the run's transitions.jsonl from the kill on.")
+    setting += (f". Whole bench {result['seconds']:g} s. Safe plate, from the killed service's exit: for actuation, 0.2 "
+                "if all six servos' bus watchdogs had fired 200 ms after it (read over the servo link), — if not; for "
+                "the router, until the six servos' goals were level or their torque off (read over the servo link); for "
+                "the sim, until actuation said over the bus (telemetry or alert) that it holds level or turned the "
+                "torque off; the others, until actuation's telemetry said it holds level; — when not within "
+                f"{SAFE_WAIT_S:g} s. Steps lost/duplicated and forgeries from the run's transitions.jsonl from the kill "
+                "on; identity-copying forgeries carry the learner's identity string but not the run key's MAC.")
     parts = [p for p, on in (("kills", bool(result["table"])), (f"fuzz ({a.fuzz:,} + {a.fuzz:,} per topic)",
                                                                  bool(result["fuzz_rounds"])),
                              (f"a {a.soak_s:g} s soak", bool(result["soak"]))) if on]
