@@ -10,9 +10,10 @@ what it observed. The rules, enforced whatever the sender:
 - a hardware error on any servo → fault: torque off all six, latched until a
   ``clear`` (which reboots the servos in error);
 - a command counts only if ``CommandGate`` admits it: during a run, only from
-  that run's learner (run id, identity, rising sequence), computed from a
-  State this service saw less than ``state_age_max_s`` ago, and no faster than
-  the task's control rate allows; outside a run, only from operator tools.
+  that run's learner (run id, identity, rising sequence, and the MAC of the run
+  key the supervisor hands over, ``shared.runkey``), computed from a State this
+  service saw less than ``state_age_max_s`` ago, and no faster than the task's
+  control rate allows; outside a run, only from operator tools.
 
 The tilt and rate limits themselves live in the command chain; ``slew``
 brings a held plate back to level within the same rate limit.
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared import runkey
 from shared.config import ActuationConfig
 from shared.sequence import SeqTracker
 
@@ -127,6 +129,8 @@ RUN_PHASES = ("train", "eval")  # a run's learner drives only in these
 SCHEDULE_MAX_AGE_S = 1.0  # no Schedule for this long: no run is known to be current (the supervisor is gone)
 RATE_SLACK = 2.0  # commands may come this much faster than the control rate on average (a loaded learner's jitter)
 RATE_BURST = 3.0  # and three in a row (late ticks, then one on time)
+KEY_RETRY_S = 1.0  # the supervisor is asked for a run's key at most this often
+KEPT_KEYS = 8  # the keys of this many (run, learner) pairs are kept
 
 
 class CommandGate:
@@ -140,6 +144,12 @@ class CommandGate:
     half a control period after the previous admitted one. Outside a run only
     operator tools (any other source) drive; a ``learner`` command does not.
     ``admit`` returns "" or the reason for refusing, and counts refusals by kind.
+
+    The run key: when the Schedule names the run's learner, its commands must carry the MAC of the key
+    the learner agreed with the supervisor, which the service fetches from the supervisor
+    (``key_wanted`` says for which run and learner, ``set_key`` hands it in; None when the
+    supervisor offers none, an older one or an older learner's run). Until then the run's commands
+    are refused and the plate is held level: a copied identity string must not drive it meanwhile.
     """
 
     def __init__(self, cfg: ActuationConfig, control_hz: float):
@@ -153,6 +163,34 @@ class CommandGate:
         self._states: OrderedDict[int, tuple[int, float]] = OrderedDict()
         self._seqs = SeqTracker()
         self.refused: dict[str, int] = {}
+        self._keys: OrderedDict[tuple[str, str], bytes | None] = OrderedDict()  # (run, learner) → key
+        self._asked: dict[tuple[str, str], float] = {}
+        self._doubted: set[tuple[str, str]] = set()  # a command failed its key's MAC: ask again (a new key)
+
+    def key_wanted(self, now_s: float) -> tuple[str, str] | None:
+        """The (run id, learner) whose key to ask the supervisor for now, or None; at most every ``KEY_RETRY_S``
+        per pair, and again after a command failed the key in hand (the learner may have agreed a new one)."""
+        run = self.current_run(now_s)
+        if run is None or not run.learner:
+            return None
+        pair = (run.run_id, run.learner)
+        if pair in self._keys and pair not in self._doubted:
+            return None
+        if now_s - self._asked.get(pair, -1e18) < KEY_RETRY_S:
+            return None
+        self._asked[pair] = now_s
+        return pair
+
+    def set_key(self, run_id: str, learner: str, key: bytes | None) -> None:
+        """The supervisor's answer for (run, learner): its key, or None when it offers none (unsealed commands)."""
+        pair = (run_id, learner)
+        self._keys[pair] = key
+        self._keys.move_to_end(pair)
+        self._doubted.discard(pair)
+        while len(self._keys) > KEPT_KEYS:
+            old, _ = self._keys.popitem(last=False)
+            self._asked.pop(old, None)
+            self._doubted.discard(old)
 
     def observe_schedule(self, sched, now_s: float) -> None:
         if sched is not self._sched and now_s > self._forget_before:
@@ -192,6 +230,14 @@ class CommandGate:
             return self._refuse("run", f"a command for run {cmd.run_id!r}, not the current {run.run_id!r}")
         if run.learner and cmd.sender != run.learner:
             return self._refuse("sender", f"a command from {cmd.sender!r}, not run {run.run_id}'s learner")
+        if run.learner:
+            pair = (run.run_id, run.learner)
+            if pair not in self._keys:
+                return self._refuse("key", f"no word from the supervisor yet on run {run.run_id}'s key: holding level")
+            key = self._keys[pair]
+            if key is not None and not runkey.verify(key, cmd):
+                self._doubted.add(pair)
+                return self._refuse("mac", f"a command without run {run.run_id}'s key MAC: not from its learner")
         if why := self._seqs.problem(cmd.sender, cmd.seq, now_s):
             return self._refuse("seq", why)
         st = self._states.get(cmd.state_seq)

@@ -6,6 +6,10 @@ everything else happens in ``Actuation.run`` on the caller's thread. Torque goes
 off on every exit path — stop request, signal, exception — for every servo,
 each tried even if another fails.
 
+During a run whose learner agreed a run key with the supervisor (``shared.runkey``), a helper thread
+asks the supervisor for that key (``{"op": "run_key"}``, by a Diffie-Hellman of its own) so that the
+gate can check each learner command's MAC; the loop never waits for the answer.
+
 Nothing on the bus can stop the service's safety: the watchdogs count on its
 own clock (monotonic; in simulation a ``RateClock`` that only takes its rate
 from the sim's clock), telemetry and hardware-error reads run on the wall's
@@ -48,6 +52,34 @@ HOLD_REWRITE_S = 0.5  # a level plate's goals are re-sent this often (a rebooted
 KEEPALIVE_FRACTION = 0.25  # the bus is never quiet longer than this fraction of the servos' bus watchdog
 FAULTS_PER_STEP = 8  # a flood of Fault messages cannot keep the loop from its commands and reads
 RECOVER_MIN_GAP_S = 1.0  # a `clear` reboots the servos at most this often (wall clock)
+KEY_REQUEST_TIMEOUT_S = 1.0
+_NO_ANSWER = object()
+
+
+def fetch_run_key(session, rig: str, run_id: str, learner: str, timeout_s: float = KEY_REQUEST_TIMEOUT_S):
+    """The key of run ``run_id`` with ``learner`` from the supervisor (unwrapped from its answer to a
+    Diffie-Hellman of this side's); None when it offers none (an older supervisor, or an older learner's
+    run); ``_NO_ANSWER`` when it gave no usable answer (none, another run or learner): ask again later."""
+    from shared import runkey
+    from shared.bus import BusError, request
+    from shared.topics import query_key
+
+    pair = runkey.KeyPair()
+    try:
+        rep = request(session, query_key(rig), {"op": "run_key", "run_id": run_id, "dh": pair.public}, timeout_s)
+    except BusError:
+        return _NO_ANSWER
+    if not rep.get("ok"):
+        # an older supervisor knows no such op: it offers no key, and the sender check is all there is
+        return None if "unknown op" in str(rep.get("error", "")) else _NO_ANSWER
+    if rep.get("run_id") != run_id or rep.get("learner") != learner:
+        return _NO_ANSWER  # it drives another run or learner than the Schedule we hold named
+    if rep.get("key") is None:
+        return None
+    try:
+        return runkey.unwrap(rep["key"], runkey.derive(pair, rep.get("dh"), run_id, "actuation:" + learner))
+    except (ValueError, TypeError):
+        return _NO_ANSWER
 
 
 class Actuation:
@@ -120,6 +152,28 @@ class Actuation:
         # the kernel closes its socket) holds the plate now, not a command timeout later
         self._deaths: deque = deque()  # (service, when) not yet acted on
         self._live_sub = session.liveliness().declare_subscriber(liveliness_key(rig, "*"), self._on_liveliness)
+        # the run key: the loop hands a (run, learner) to the helper thread, which asks the supervisor
+        self._key_jobs: queue.Queue[tuple[str, str]] = queue.Queue(maxsize=1)
+        self._key_done: deque = deque()  # (run, learner, key or None) not yet given to the gate
+        self._closing = threading.Event()
+        self._key_thread = threading.Thread(target=self._key_worker, args=(session, rig), name="actuation-run-key",
+                                            daemon=True)
+        self._key_thread.start()
+
+    def _key_worker(self, session, rig: str) -> None:
+        while not self._closing.is_set():
+            try:
+                run_id, learner = self._key_jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                key = fetch_run_key(session, rig, run_id, learner)
+            except Exception:  # a closing session, say: asked again later
+                log.exception("asking the supervisor for the run key failed")
+                continue
+            if key is not _NO_ANSWER:
+                self._key_done.append((run_id, learner, key))
+                self._wake.set()
 
     def _on_command(self, m: schemas.Command) -> None:
         self._cmds.append((m, self.clock()))
@@ -351,6 +405,13 @@ class Actuation:
         sched = self.sub_schedule.latest()
         if sched is not None:
             self.gate.observe_schedule(sched, self._rx_t["schedule"] or now)
+        while self._key_done:
+            self.gate.set_key(*self._key_done.popleft())
+        if (want := self.gate.key_wanted(now)) is not None:
+            try:
+                self._key_jobs.put_nowait(want)
+            except queue.Full:  # the helper is still asking: this pair's turn comes after KEY_RETRY_S
+                pass
         state = self.sub_state.latest()
         self.safety.observe_state(None if state is None else state.valid, self._age("state", now), now)
         cmd = None
@@ -459,6 +520,8 @@ class Actuation:
     def close(self) -> None:
         from shared.bus import close_all
 
+        self._closing.set()
+        self._key_thread.join(timeout=KEY_REQUEST_TIMEOUT_S + 1.0)
         close_all(self.sub_command, self.sub_state, self.sub_fault, self.sub_schedule, self.pub_telemetry,
                   self.pub_alert, token=self.token)
         try:

@@ -10,8 +10,9 @@ and picks its own file, so the router knows who is talking:
   puck releases, and only it may declare the supervisor's queryable;
 - every other topic with one producer (state, telemetry, learner stats, the
   sim's frames, truth and clock) may be published by that producer only;
-- only ``cli`` (the operator's commands, ``just up``) and ``learner`` (which
-  fetches its run's config there) may query the supervisor;
+- only ``cli`` (the operator's commands, ``just up``), ``learner`` (which
+  fetches its run's config there) and ``actuation`` (which fetches the run key
+  its learner's commands are checked with) may query the supervisor;
 - a session without a known user and password is refused at connection.
 
 The rules are generated from ``shared.topics`` so they cannot drift from the
@@ -50,7 +51,7 @@ PUBLISHERS = {
     "truth": ("sim",),
     "clock": ("sim",),
 }
-QUERIERS = ("cli", "learner")  # who may call the supervisor's queryable
+QUERIERS = ("cli", "learner", "actuation")  # who may call the supervisor's queryable
 QUERYABLE = ("supervisor",)  # who may answer it
 LEARNER_QUERIERS = ("supervisor", "cli")  # who may ask the learner for the commands it sent
 

@@ -8,7 +8,8 @@ this order every few milliseconds:
    (JSON ``{"op": ...}``: start, status, pause, resume, stop, eval, fault,
    config, services), each with a reply ``{"ok": bool, ...}``; a learner's
    ``config`` with a Diffie-Hellman public (``dh``) agrees the run key its
-   Commands are sealed with (``shared.runkey``);
+   Commands are sealed with (``shared.runkey``), which ``run_key`` hands
+   over to actuation by a Diffie-Hellman of its own;
 2. turn liveliness changes of the watched services into pause/resume;
 3. count one control step per learner Command (while training or
    evaluating) and apply what the schedule asks at that step: a new setpoint,
@@ -607,6 +608,8 @@ class SupervisorService:
                 if p.is_file():
                     return {"run_id": rid, "toml": p.read_text()}
             raise RequestError(f"unknown run id {rid!r}")
+        if op == "run_key":
+            return self._hand_over_key(req)
         if op == "services":
             with self._alerts_lock:
                 alerts = dict(self._alerts)
@@ -622,7 +625,7 @@ class SupervisorService:
                 "run": self.run.status() if self.run is not None else None,
             }
         raise RequestError(f"unknown op {op!r}; one of start, status, pause, resume, stop, eval, fault, config, "
-                           "services")
+                           "run_key, services")
 
     def _bind_learner(self, learner: str, dh) -> dict:
         """The learner that fetched the config drives the run from now on; with a Diffie-Hellman public
@@ -651,6 +654,27 @@ class SupervisorService:
                                        message=f"run {run.run_id}: its learner is now {learner} "
                                                f"(was {prev}); commands from {prev} no longer count"))
         self._next_publish = 0.0  # actuation learns the new identity from the next Schedule
+        return out
+
+    def _hand_over_key(self, req: dict) -> dict:
+        """``{"op": "run_key", "run_id", "dh"}`` (actuation): the current run's learner and its run key, wrapped
+        (XOR) with a sha256 of a Diffie-Hellman shared secret with the asker; ``key`` None when the learner
+        agreed none. As with the learner's exchange, a listener cannot unwrap it; an identity that may not
+        ask is the router's access control's to refuse."""
+        from shared import runkey
+
+        run = self._check_run_id(req)
+        if run.phase in ("stopped", "idle") or self.step_gate is None:
+            raise RequestError(f"run {run.run_id} is {run.phase}: it has no learner to check")
+        gate = self.step_gate
+        out: dict[str, Any] = {"run_id": run.run_id, "learner": gate.learner, "key": None}
+        if gate.key is not None:
+            pair = runkey.KeyPair()
+            try:
+                wrapping = runkey.derive(pair, req.get("dh"), run.run_id, "actuation:" + gate.learner)
+            except ValueError as e:
+                raise RequestError(f"bad dh: {e}") from None
+            out.update(dh=pair.public, key=runkey.wrap(gate.key, wrapping))
         return out
 
     def _continue(self, req: dict) -> dict:

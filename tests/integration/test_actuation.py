@@ -361,3 +361,55 @@ def test_sigkill_of_actuation_leaves_every_servo_stopped_by_its_bus_watchdog(rig
     rig["act"] = procs.start("actuation", "--port", str(rig["link"]), "--connect", rig["router"], name="actuation2")
     up = rig["watch"].wait("telemetry", lambda m: m.torque_on, timeout_s=30, since=t)
     assert up is not None, rig["act"].output()
+
+
+def test_during_a_keyed_run_actuation_drives_with_the_learners_sealed_commands_and_refuses_a_copy(rig, procs, tmp_path):
+    """Actuation fetches the run key from the supervisor (its own Diffie-Hellman) and then tracks the learner;
+    a Command that copies the learner's identity, run id and state with a fresh seq but no MAC drives nothing."""
+    from shared.bus import open_session, request
+    from shared.topics import query_key, topic
+    from tests.fake_rig import FakeRigProc
+
+    router, watch = rig["router"], rig["watch"]
+    procs.start("supervisor", "--connect", router, "--runs-dir", str(tmp_path), name="supervisor")
+    procs.start("learner", "--connect", router, "--set", f'supervisor.runs_dir="{tmp_path}"', name="learner")
+    procs.items.append(FakeRigProc("--connect", router, name="fake_rig"))  # the States the learner acts on
+    with open_session(connect=[router]) as s:
+        deadline = time.monotonic() + 60
+        rep: dict = {}
+        while time.monotonic() < deadline:
+            try:
+                rep = request(s, query_key("sim"), {"op": "start", "algo": "pd", "run_id": "k"}, timeout_s=2.0)
+                break
+            except Exception:
+                time.sleep(0.3)
+        assert rep.get("ok"), rep
+        cmd = watch.wait("command", lambda m: m.run_id == "k" and m.mac, timeout_s=60)
+        assert cmd is not None, procs.dump()
+        t_cmd = cmd[0]
+        # actuation tracks the sealed commands: it got the key
+        tracking = watch.wait("telemetry", lambda m: not m.holding_level, timeout_s=20, since=t_cmd)
+        assert tracking is not None, procs.dump()
+        key = topic("command").key("sim")
+        refused = None
+        for _ in range(3):  # actuation alerts on refusals at most once a second, naming the latest: so after a quiet second
+            t0 = time.monotonic()
+            time.sleep(1.1)
+            if any("refused" in m.message for _, m in watch.items("alert", since=t0)):
+                continue  # some other refusal spoke meanwhile: another quiet second
+            t0 = time.monotonic()
+            for _ in range(10):
+                real = [m for _, m in watch.items("command") if m.mac][-1]  # the learner's newest, not a copy
+                s.put(key, msgspec.msgpack.encode(schemas.Command(
+                    seq=real.seq + 1, action=(1.0, 1.0), source="learner", state_seq=real.state_seq,
+                    state_capture_ns=real.state_capture_ns, run_id=real.run_id, sender=real.sender)))
+                time.sleep(0.02)
+            refused = watch.wait("alert", lambda m: m.source == "actuation" and "refused" in m.message,
+                                 timeout_s=2, since=t0)
+            if refused is not None and "key MAC" in refused[1].message:
+                break
+        assert refused is not None and "key MAC" in refused[1].message, \
+            [m.message for _, m in watch.items("alert", since=t0)]
+        # and the learner's own commands go on driving
+        assert watch.wait("telemetry", lambda m: not m.holding_level, timeout_s=5, since=time.monotonic())
+        request(s, query_key("sim"), {"op": "stop"}, timeout_s=3.0)

@@ -30,7 +30,8 @@ def test_only_learner_and_teleop_may_command_only_the_supervisor_may_schedule():
     assert users - _denied_to(acl, "learner/command", "put") == {"learner", "teleop"}
     for suffix in ("supervisor/schedule", "supervisor/setpoint", "supervisor/fault"):
         assert users - _denied_to(acl, suffix, "put") == {"supervisor"}
-    assert users - _denied_to(acl, "supervisor/rpc", "query") == {"cli", "learner"}
+    # actuation asks it for the run key its learner's commands are checked with
+    assert users - _denied_to(acl, "supervisor/rpc", "query") == {"cli", "learner", "actuation"}
     assert users - _denied_to(acl, "supervisor/rpc", "declare_queryable") == {"supervisor"}
     assert users - _denied_to(acl, "perception/state", "put") == {"perception"}
     assert users - _denied_to(acl, "sim/clock", "put") == {"sim"}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import msgspec
@@ -315,6 +316,7 @@ def test_the_gate_admits_only_the_current_runs_learner_with_fresh_state_at_the_t
     from services.actuation.safety import CommandGate
 
     g = CommandGate(cfg.actuation, control_hz=10.0)
+    g.set_key("run-a", "L1", None)  # a supervisor that offers no run key: the checks below are all there is
     g.observe_state(7, 77, 0.0)
     assert "no run" in g.admit(_cmd(1), 0.05)  # no schedule: a learner command drives nothing
     assert g.admit(schemas.Command(action=(0.1, 0.0), source="teleop"), 0.05) == ""  # operator tool, no run
@@ -349,6 +351,7 @@ def test_one_forged_huge_seq_with_a_copied_identity_does_not_lock_the_learner_ou
     from services.actuation.safety import CommandGate
 
     g = CommandGate(cfg.actuation, control_hz=10.0)
+    g.set_key("run-a", "L1", None)
     g.observe_schedule(_Sched(), 0.0)
     g.observe_state(7, 77, 0.0)
     assert g.admit(_cmd(1), 0.05) == ""
@@ -356,6 +359,111 @@ def test_one_forged_huge_seq_with_a_copied_identity_does_not_lock_the_learner_ou
     assert "more than its sender can have sent" in g.admit(_cmd(2**62, state_seq=8, capture=88), 0.15)
     g.observe_state(9, 99, 0.2)
     assert g.admit(_cmd(2, state_seq=9, capture=99), 0.25) == ""  # the real learner's next command still drives
+
+
+def test_with_a_run_key_the_gate_holds_until_it_has_it_then_admits_only_sealed_commands(cfg):
+    from services.actuation.safety import KEY_RETRY_S, CommandGate
+    from shared import runkey
+
+    key = runkey.derive(runkey.KeyPair(), runkey.KeyPair().public, "run-a", "L1")
+    g = CommandGate(cfg.actuation, control_hz=10.0)
+    assert g.key_wanted(0.0) is None  # no run: no key to ask for
+    g.observe_schedule(_Sched(), 0.0)
+    assert g.key_wanted(0.0) == ("run-a", "L1") and g.key_wanted(0.5) is None  # asked, not again at once
+    g.observe_state(7, 77, 0.0)
+    # before the supervisor answers, not even the learner's sealed command drives: the plate stays level
+    assert "holding level" in g.admit(runkey.seal(key, _cmd(1)), 0.05) and g.refused == {"key": 1}
+    assert g.key_wanted(KEY_RETRY_S) == ("run-a", "L1")  # no answer yet: asked again
+    g.set_key("run-a", "L1", key)
+    assert g.key_wanted(2 * KEY_RETRY_S) is None
+    assert g.admit(runkey.seal(key, _cmd(1)), 0.1) == ""
+    # the learner's identity, run id and state with the next seq, copied: unsealed, or under another key
+    other = runkey.derive(runkey.KeyPair(), runkey.KeyPair().public, "run-a", "L1")
+    g.observe_state(8, 88, 0.2)
+    assert "MAC" in g.admit(_cmd(2, state_seq=8, capture=88), 0.25)
+    assert "MAC" in g.admit(runkey.seal(other, _cmd(2, state_seq=8, capture=88)), 0.25)
+    assert g.refused["mac"] == 2
+    assert g.admit(runkey.seal(key, _cmd(2, state_seq=8, capture=88)), 0.3) == ""  # no seq used up by them
+    # a failed MAC makes the gate ask again (the learner may have agreed a new key), within the retry bound
+    g.observe_schedule(_Sched(), 2.5)  # the supervisor's next Schedule
+    assert g.key_wanted(2.5) == ("run-a", "L1")
+    # a new learner of the run: its key is asked for, its commands wait for it
+    g.observe_schedule(_Sched(learner="L2"), 3.0)
+    assert g.key_wanted(3.0) == ("run-a", "L2")
+    g.observe_state(9, 99, 3.0)
+    assert "holding level" in g.admit(_cmd(1, state_seq=9, capture=99, sender="L2"), 3.05)
+
+
+def test_actuation_fetches_the_run_key_from_the_supervisor_without_waiting_for_it(service, cfg):
+    """The service's helper thread asks the supervisor's queryable; the loop goes on (holding) meanwhile."""
+    from services.actuation.safety import Mode
+    from shared import runkey
+    from shared.bus import answer_requests
+    from shared.topics import query_key
+
+    act, bus, pubs, alerts = service
+    clk = act.fake_clock
+    key = runkey.derive(runkey.KeyPair(), runkey.KeyPair().public, "r1", "L1")
+    asked = []
+
+    def supervisor(req):
+        asked.append(req)
+        pair = runkey.KeyPair()
+        wrapping = runkey.derive(pair, req["dh"], "r1", "actuation:L1")
+        return {"run_id": "r1", "learner": "L1", "dh": pair.public, "key": runkey.wrap(key, wrapping)}
+
+    q = act.test_session.declare_queryable(query_key("unit"))
+    try:
+        _send(act, pubs["schedule"], schemas.Schedule(run_id="r1", phase="train", learner="L1"), act.sub_schedule)
+        seq = iter(range(1, 100))
+
+        def command(state_seq: int, sealed: bool = True):
+            act._states.append((state_seq, state_seq * 11, clk.t))
+            c = schemas.Command(seq=next(seq), action=(0.5, 0.5), source="learner", run_id="r1", sender="L1",
+                                state_seq=state_seq, state_capture_ns=state_seq * 11)
+            act._cmds.append((runkey.seal(key, c) if sealed else c, clk.t))
+
+        command(1)
+        assert act.step(clk.t).mode is Mode.HOLD and act.gate.refused == {"key": 1}  # not answered yet
+        assert _wait_for(lambda: (answer_requests(q, supervisor, logging.getLogger("test")), bool(asked))[1])
+        assert _wait_for(lambda: len(act._key_done) > 0)
+        clk.t += 0.01
+        command(2)
+        assert act.step(clk.t).mode is Mode.TRACK
+        clk.t += 0.01
+        command(3, sealed=False)  # a copy of the learner without the MAC
+        act.step(clk.t)
+        assert act.gate.refused.get("mac") == 1
+    finally:
+        q.undeclare()
+
+
+def test_an_older_supervisor_that_knows_no_run_key_leaves_the_sender_check_as_it_was(service, cfg):
+    from services.actuation.safety import Mode
+    from shared.bus import answer_requests
+    from shared.topics import query_key
+
+    act, bus, pubs, alerts = service
+    clk = act.fake_clock
+    asked = []
+
+    def old_supervisor(req):
+        asked.append(req)
+        raise ValueError(f"unknown op {req.get('op')!r}; one of start, status, pause, resume, stop, eval, fault")
+
+    q = act.test_session.declare_queryable(query_key("unit"))
+    try:
+        _send(act, pubs["schedule"], schemas.Schedule(run_id="r1", phase="train", learner="L1"), act.sub_schedule)
+        act.step(clk.t)
+        assert _wait_for(lambda: (answer_requests(q, old_supervisor, logging.getLogger("test")), bool(asked))[1])
+        assert _wait_for(lambda: len(act._key_done) > 0)
+        clk.t += 0.01
+        act._states.append((1, 11, clk.t))
+        act._cmds.append((schemas.Command(seq=1, action=(0.5, 0.5), source="learner", run_id="r1", sender="L1",
+                                          state_seq=1, state_capture_ns=11), clk.t))
+        assert act.step(clk.t).mode is Mode.TRACK  # unsealed, as before run keys
+    finally:
+        q.undeclare()
 
 
 def test_a_chain_service_whose_session_ends_holds_the_plate_at_once(service, cfg, caplog):
@@ -367,6 +475,7 @@ def test_a_chain_service_whose_session_ends_holds_the_plate_at_once(service, cfg
 
     act, bus, pubs, alerts = service
     clk = act.fake_clock
+    act.gate.set_key("r1", "L1", None)  # no supervisor here to hand over a run key: as an older one, none
     _send(act, pubs["schedule"], schemas.Schedule(run_id="r1", phase="train", learner="L1"), act.sub_schedule)
     seq = iter(range(1, 100))
 
