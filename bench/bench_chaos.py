@@ -392,6 +392,8 @@ def kill_trial(stack: Stack, session, tel, name: str, sig: int) -> dict:
                 for tp in ("telemetry", "alert")]
     with Forger(session, "chaos") as forger:
         time.sleep(1.0)  # the forger at work on a healthy run first
+        # a plate already held level before the kill makes its time to a safe plate say nothing: reported
+        out["actuation_tracking_at_kill"] = (m := tel.latest(max_age_s=0.5)) is not None and not m.holding_level
         t_kill = time.monotonic()
         stack.procs[name].send_signal(sig)
         try:
