@@ -9,7 +9,11 @@ identity strings cannot compute that key, so its copies fail to verify. An *acti
 speaks the protocol first (fetches the config as if it were the learner) is not stopped here;
 that is the router's access control's job (the lab profile).
 
-Standard library only: ``secrets`` for the private exponent, ``hashlib``/``hmac`` for the rest.
+Actuation gets the same key from the supervisor by a Diffie-Hellman of its own, the key wrapped
+(XOR) with a hash of that exchange's secret (``wrap``/``unwrap``).
+
+No crypto library: ``secrets`` for the private exponents, ``hashlib``/``hmac`` for the rest, and
+msgspec's msgpack for the canonical bytes of the fields a MAC covers.
 """
 
 from __future__ import annotations
@@ -17,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from dataclasses import dataclass, field
 
 import msgspec
 
@@ -36,20 +39,27 @@ P = int(
 G = 2
 _P_BYTES = (P.bit_length() + 7) // 8
 KEY_BYTES = 32
+EXPONENT_BITS = 320
 MAC_BYTES = 16  # truncated HMAC-SHA256: 128 bits are far beyond what a forger can guess at bus rates
 _KDF_LABEL = b"softstewart run key v1"
 _MAC_LABEL = b"softstewart command mac v1"
 
 
-@dataclass(frozen=True)
 class KeyPair:
-    """One side's ephemeral Diffie-Hellman pair: a fresh private exponent, ``public`` as hex."""
+    """One side's ephemeral Diffie-Hellman pair: a fresh private exponent, ``public`` (g^x mod p) as hex.
 
-    private: int = field(default_factory=lambda: secrets.randbelow(P - 3) + 2, repr=False)
+    The exponent has ``EXPONENT_BITS`` bits, the size RFC 3526 (section 8) gives for this group's strength,
+    rather than the full 2048: a full one costs several times the work, in the supervisor's own loop.
+    """
 
-    @property
-    def public(self) -> str:
-        return format(pow(G, self.private, P), "x")
+    __slots__ = ("private", "public")
+
+    def __init__(self, private: int | None = None):
+        self.private = secrets.randbits(EXPONENT_BITS) | (1 << (EXPONENT_BITS - 1)) if private is None else private
+        self.public = format(pow(G, self.private, P), "x")
+
+    def __repr__(self) -> str:
+        return f"KeyPair(public={self.public[:16]}...)"
 
 
 def _peer(peer_public_hex: str) -> int:
