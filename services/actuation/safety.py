@@ -233,7 +233,9 @@ class CommandGate:
         if run.learner:
             pair = (run.run_id, run.learner)
             if pair not in self._keys:
-                return self._refuse("key", f"no word from the supervisor yet on run {run.run_id}'s key: holding level")
+                return self._refuse("key", f"no word from the supervisor yet on run {run.run_id}'s key, holding level "
+                                           "(asked every second; a lab profile made before run keys denies the "
+                                           "question: make it again with `softstewart lab-profile DIR --force`)")
             key = self._keys[pair]
             if key is not None and not runkey.verify(key, cmd):
                 self._doubted.add(pair)

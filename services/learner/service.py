@@ -29,8 +29,8 @@ call; the deadline misses in LearnerStats show what that costs.
 A run is announced by the supervisor's Schedule (run id); the learner asks the
 supervisor for that run's config (``{"op": "config"}`` on its queryable, with a
 fresh Diffie-Hellman public that agrees the run key every Command of the run is
-sealed with: ``shared.runkey``), builds the agent, and checkpoints it into ``<runs_dir>/<run_id>/learner/checkpoints/``
-(``shared.rundir``'s one checkpoint scheme) every ``learner.checkpoint_every_steps``
+sealed with: ``shared.runkey``), builds the agent, and checkpoints it into
+``<runs_dir>/<run_id>/learner/checkpoints/`` (``shared.rundir``'s one checkpoint scheme) every ``learner.checkpoint_every_steps``
 transitions and on SIGTERM. ``--resume DIR`` loads the newest such checkpoint
 (DIR: the run directory, its ``learner/``, or one checkpoint) and continues that run.
 
