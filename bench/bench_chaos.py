@@ -25,10 +25,9 @@ the run under an identity of its own all the while (a distinctive action, so its
   **steps duplicated** (a step number twice) and **forged steps accepted** (rows with the forger's
   action).
 
-The launcher (``just up``) is
-tried on a stack of its own: SIGTERM stops its services (actuation turns the torque off on its way
-out: the time to a safe plate is the time until actuation has exited), and ``up`` again continues
-the run; SIGKILL leaves its services running on (the plate never unsafe), and ``down`` then ``up``
+The launcher (``just up``) is tried on a stack of its own: SIGTERM stops its services (actuation
+turns the torque off on its way out: the time to a safe plate is the time until actuation has
+exited), and ``up`` again continues the run; SIGKILL leaves its services running on (the plate never unsafe), and ``down`` then ``up``
 continues the run.
 
 First it fuzzes every topic a service subscribes to with ``--fuzz-count`` malformed payloads (random
