@@ -27,8 +27,8 @@ the run under an identity of its own all the while (a distinctive action, so its
 
 The launcher (``just up``) is tried on a stack of its own: SIGTERM stops its services (actuation
 turns the torque off on its way out: the time to a safe plate is the time until actuation has
-exited), and ``up`` again continues the run; SIGKILL leaves its services running on (the plate never unsafe), and ``down`` then ``up``
-continues the run.
+exited), and ``up`` again continues the run; SIGKILL leaves its services running on (the plate
+never unsafe), and ``down`` then ``up`` continues the run.
 
 First it fuzzes every topic a service subscribes to with ``--fuzz-count`` malformed payloads (random
 bytes, truncated and wrong-type encodings) and ``--fuzz`` decodable-but-hostile ones (NaN and
