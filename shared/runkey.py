@@ -91,10 +91,10 @@ def derive(pair: KeyPair, peer_public_hex: str, run_id: str, learner: str) -> by
 
 
 def _covered(cmd) -> bytes:
-    """The canonical bytes a Command's MAC covers: every field but ``mac`` and ``stamp_ns``."""
+    """The canonical bytes a Command's MAC covers: every field but ``mac`` and ``stamp_ns`` (``obs`` included)."""
     return msgspec.msgpack.encode([
         int(cmd.seq), [float(v) for v in cmd.action], str(cmd.source), int(cmd.state_seq),
-        int(cmd.state_capture_ns), str(cmd.run_id), str(cmd.sender),
+        int(cmd.state_capture_ns), str(cmd.run_id), str(cmd.sender), [float(v) for v in cmd.obs],
     ])
 
 

@@ -65,12 +65,15 @@ class _CommandFields(Msg, tag="command.v1"):
 class Command(_CommandFields, tag="command.v1", kw_only=True):
     """Roll/pitch command in [-1, 1]^2 (learner or teleop → actuation).
 
-    ``mac`` came after the first version, so (as in Schedule) it sits after ``seq`` and ``stamp_ns`` at
-    the end of the wire array: an older peer's Command decodes with ``mac=""``, and an older peer reads
-    ours as before.
+    ``mac`` and ``obs`` came after the first version, so (as in Schedule) they sit after ``seq`` and
+    ``stamp_ns`` at the end of the wire array: an older peer's Command decodes with ``mac=""`` and
+    ``obs=()``, and an older peer reads ours as before.
     """
 
     mac: str = ""  # HMAC of every field but stamp_ns under the run's key (shared.runkey); "" when unsealed
+    # the observation the action was computed from (9 values, shared.observation), sealed with it: the
+    # supervisor records the learner's own view of the step, which no other publisher's State can replace
+    obs: tuple[float, ...] = ()
 
 
 class Setpoint(Msg, tag="setpoint.v1"):

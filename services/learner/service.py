@@ -703,6 +703,7 @@ class LearnerService:
                 state_capture_ns=state.capture_stamp_ns,
                 run_id=self.run_id or "",
                 sender=self.identity,
+                obs=tuple(float(v) for v in d.obs),
             ),
             seal=None if key is None else (lambda c: runkey.seal(key, c)),
         )

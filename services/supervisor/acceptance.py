@@ -24,7 +24,10 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
+
 from shared import runkey
+from shared.observation import OBS_DIM
 from shared.sequence import SeqTracker
 
 TRAFFIC_BACKED = ("learner",)  # services whose liveliness must be backed by their messages
@@ -90,3 +93,11 @@ def traffic_alive(alive: set[str], token_since: dict[str, float], traffic_t: dic
                 continue
         out.add(name)
     return out
+
+
+def sealed_obs(cmd) -> np.ndarray | None:
+    """The observation a sealed command carries (9 finite values), or None when it carries none."""
+    if len(cmd.obs) != OBS_DIM:
+        return None
+    obs = np.asarray(cmd.obs, dtype=np.float64)
+    return obs if np.all(np.isfinite(obs)) else None

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from services.supervisor.acceptance import StepGate, traffic_alive
+from services.supervisor.acceptance import StepGate, sealed_obs, traffic_alive
 from services.supervisor.lifecycle import OPERATOR, Effect, Lifecycle, LifecycleError
 from services.supervisor.records import (
     RunRecorder,
@@ -366,6 +366,8 @@ class SupervisorService:
         if why:
             self._rejected(why)
             return False
+        if obs is None and self.step_gate.key is not None:
+            obs = sealed_obs(cmd)  # the learner's own view, under the run key: a forged State cannot replace it
         if obs is None:
             st = self._state_for(cmd)
             sp, _, _ = run.setpoint()

@@ -128,3 +128,49 @@ def test_a_copy_of_the_learners_identity_is_no_step_even_after_a_supervisor_rest
     assert not [r["step"] for r in rows if tuple(round(v, 6) for v in r["action"]) == COPIED]
     steps = [r["step"] for r in rows]
     assert steps == list(range(steps[0], steps[-1] + 1))
+
+
+STATE_MARK = (0.031415, -0.027182)  # the puck where no real state puts it
+
+
+def test_a_forged_state_under_a_real_seq_does_not_change_the_record(router, procs, tmp_path):
+    """States copied with their seq and stamp and another puck, right behind each real one: whichever the
+    learner acted on, each step's recorded observation is the one its sealed command carries (the
+    supervisor used to look the State up by seq, and record the copy, or cut the step, instead)."""
+    import msgspec
+
+    from shared.bus import Subscriber, open_session
+    from shared.rundir import read_jsonl
+    from shared.topics import topic
+
+    start_supervised_pd_stack(procs, router, tmp_path)
+    with open_session(connect=[router]) as s:
+        supervisor = SupervisorClient(s, procs)
+        supervisor.wait(lambda st: st["state"] == "idle", 30, "the supervisor")
+        assert supervisor.request({"op": "start", "algo": "pd", "run_id": "f"})["ok"]
+        supervisor.wait(lambda st: st["state"] == "train" and st["step"] >= 10, 60, "training steps")
+        seen: dict[int, tuple] = {}
+        cmds = Subscriber(s, "command", "sim", on_msg=lambda c: seen.__setitem__(c.stamp_ns, c.obs))
+        states = Subscriber(s, "state", "sim")
+        key = topic("state").key("sim")
+        sent, t_end, last = 0, time.monotonic() + 4.0, -1
+        while time.monotonic() < t_end:
+            real = states.wait_next(1.0)
+            if real is None or real.seq == last:
+                continue
+            last = real.seq
+            for _ in range(3):
+                s.put(key, msgspec.msgpack.encode(msgspec.structs.replace(real, puck_xy_m=STATE_MARK)))
+                sent += 1
+        time.sleep(0.5)
+        supervisor.request({"op": "stop"})
+        states.close()
+        cmds.close()
+    assert sent > 50
+    rows = [r for r in read_jsonl(tmp_path / "f" / "transitions.jsonl") if r["command_stamp_ns"] in seen]
+    assert len(rows) > 20
+    differ = [r["step"] for r in rows if not all(
+        math.isclose(a, b, abs_tol=1e-9) for a, b in zip(r["obs"], seen[r["command_stamp_ns"]], strict=True))]
+    assert not differ, f"{len(differ)} of {len(rows)} steps recorded another observation than their command's"
+    steps = [r["step"] for r in rows]
+    assert steps == list(range(steps[0], steps[-1] + 1))
