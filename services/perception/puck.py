@@ -267,32 +267,36 @@ def fit_rim(frame: RectifiedView, uv: np.ndarray, r: float) -> tuple[np.ndarray,
     mid = 0.5 * (_RHO[1:] + _RHO[:-1])
     step = _RHO[1] - _RHO[0]
 
-    def subsample(k: int, row: np.ndarray) -> float:
-        if 0 < k < len(row) - 1:
-            a, b, c = row[k - 1], row[k], row[k + 1]
-            den = a - 2 * b + c
-            if den != 0:
-                return mid[k] + step * float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
-        return float(mid[k])
+    def subsample(k: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Each row's extremum at ``k`` refined by a parabola through its neighbours, in units of r."""
+        ok = (k > 0) & (k < rows.shape[1] - 1)
+        kc = np.clip(k, 1, rows.shape[1] - 2)
+        n = np.arange(len(rows))
+        a, b, c = rows[n, kc - 1], rows[n, kc], rows[n, kc + 1]
+        den = a - 2 * b + c
+        ok &= den != 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.clip(0.5 * (a - c) / np.where(ok, den, 1), -0.5, 0.5)
+        return mid[k] + step * np.where(ok, t, 0).astype(np.float64)
 
+    # every ray at once: the inner edge is the steepest fall in the band, then the first rise beyond it
+    # as steep as half that fall, climbed to its top (the ring's outer edge)
     inner_band = (mid > 0.6) & (mid < 0.9)
-    inner, outer = [], []  # (ray, radius in units of r)
-    for i in range(_RAYS):
-        if not inside[i].all():
-            continue
-        gi = np.where(inner_band, g[i], 0.0)
-        k = int(np.argmin(gi))
-        fall = -gi[k]
-        if fall < 8.0:  # no ball-to-ring edge on this ray
-            continue
-        inner.append((i, subsample(k, -gi)))
-        rise = np.where(mid > mid[k] + 0.12, g[i], 0.0)
-        j = np.flatnonzero(rise >= 0.5 * fall)
-        if j.size:  # the first rise as steep as half the fall: the ring's outer edge
-            j0 = int(j[0])
-            while j0 + 1 < len(rise) and rise[j0 + 1] > rise[j0]:
-                j0 += 1
-            outer.append((i, subsample(j0, rise)))
+    gi = np.where(inner_band[None, :], g, 0.0)
+    k = np.argmin(gi, axis=1)
+    rays = np.arange(_RAYS)
+    fall = -gi[rays, k]
+    use = inside.all(axis=1) & (fall >= 8.0)  # else no ball-to-ring edge on this ray
+    r_inner = subsample(k, -gi)
+    rise = np.where(mid[None, :] > (mid[k] + 0.12)[:, None], g, 0.0)
+    steep = rise >= 0.5 * fall[:, None]
+    has = use & steep.any(axis=1)
+    j = np.argmax(steep, axis=1)
+    top = (np.diff(rise, axis=1) <= 0) & (np.arange(rise.shape[1] - 1)[None, :] >= j[:, None])
+    j_top = np.where(top.any(axis=1), np.argmax(top, axis=1), rise.shape[1] - 1)
+    r_outer = subsample(j_top, rise)
+    inner = [(int(i), float(r_inner[i])) for i in np.flatnonzero(use)]  # (ray, radius in units of r)
+    outer = [(int(i), float(r_outer[i])) for i in np.flatnonzero(has)]
     if len(inner) < _RAYS // 3:
         return None
 
