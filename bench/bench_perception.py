@@ -9,8 +9,9 @@ pipeline in this process, and prints one JSON object: render ms (p50/p99/max,
 the sim's 60 Hz budget is ~8 ms), pipeline latency per frame (frame in → State
 out, p50/p99/max), the rate that latency allows, the cost of a whole-frame
 search, the cost of a re-acquisition (every ``--reacquire-every``-th frame the
-estimator forgets where the tags and the puck were, so that frame is searched
-whole, as after everything was lost), and the errors against the rendered truth. OpenCV runs one thread,
+estimator forgets where the tags and the puck were, as after everything was
+lost: each frame until both are found again is timed, the tags' whole-frame
+search on the first and the puck's on the next), and the errors against the rendered truth. OpenCV runs one thread,
 pupil-apriltags ``nthreads`` = 1, and the process is pinned to one CPU.
 
 ``--bus S`` adds the distributed figure: a router and `softstewart perception`
@@ -33,6 +34,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 DEG = math.pi / 180
+
+REACQ_FRAMES = 3  # a re-acquisition not done within this many frames counts as not found
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
 
     render_ms, proc_ms, full_ms, tags_ms, puck_ms, reacq_ms, reacq_cpu_ms = [], [], [], [], [], [], []
     n_reacq = n_reacq_ok = 0
+    reacq_frame = 0  # 0, or which frame of a re-acquisition this is (1: the one after everything was forgotten)
+    reacq_frames: list[int] = []  # frames each re-acquisition took
     tilt_err, yaw_err, puck_err, vel_err = [], [], [], []
     n_plate = n_puck = n_visible = 0
     frames_for_bus: list = []
@@ -94,17 +99,30 @@ def main(argv: list[str] | None = None) -> int:
         if reacquire:
             est.forget()
             t1 = time.perf_counter()
+            reacq_frame = 1
+        elif reacq_frame:
+            if hidden:
+                reacq_frame = 0  # a hand over the puck mid-way: not a re-acquisition to time
+            else:
+                reacq_frame += 1
+        reacquire = reacq_frame > 0
         fulls = est.puck.full_searches + est.tags.full_searches
         c1 = time.thread_time()
         s = est.process(img, int(i * 1e9 / fps))
         t2 = time.perf_counter()
         c2 = time.thread_time()
         render_ms.append((t1 - t0) * 1e3)
-        if reacquire:
+        if reacquire:  # each frame until both are found again (one whole-frame search a frame)
             reacq_ms.append((t2 - t1) * 1e3)
             reacq_cpu_ms.append((c2 - c1) * 1e3)
-            n_reacq += 1
-            n_reacq_ok += s.plate_valid and s.puck_valid
+            if reacq_frame == 1:
+                n_reacq += 1
+            if s.plate_valid and s.puck_valid:
+                n_reacq_ok += 1
+                reacq_frames.append(reacq_frame)
+                reacq_frame = 0
+            elif reacq_frame >= REACQ_FRAMES:
+                reacq_frame = 0
         elif est.puck.full_searches + est.tags.full_searches > fulls:
             full_ms.append((t2 - t1) * 1e3)
         else:
@@ -147,10 +165,12 @@ def main(argv: list[str] | None = None) -> int:
             "p50": q(full_ms, 50),
             "max": round(max(full_ms), 3) if full_ms else None,
         },
-        # the whole frame searched for both tags and the puck (everything forgotten), frame in to State out
+        # everything forgotten, then each frame (in to State out) until the tags and the puck are found again:
+        # the tags' whole-frame search on the first, a lost puck's on the next
         "reacquisition_ms": {
             "count": n_reacq,
             "found_frac": round(n_reacq_ok / max(n_reacq, 1), 4),
+            "frames_max": max(reacq_frames) if reacq_frames else None,
             "p50": q(reacq_ms, 50),
             "p99": q(reacq_ms, 99),
             "max": round(max(reacq_ms), 3) if reacq_ms else None,
@@ -193,9 +213,9 @@ def main(argv: list[str] | None = None) -> int:
                           ["max", "max ms"]],
               "rows": [
                   {"what": "every frame (wall)", "n": a.frames, **{k: lat[k] for k in ("p50", "p99", "max")}},
-                  {"what": "re-acquisition, whole frame (wall)", "n": ra["count"],
+                  {"what": "re-acquisition, each frame of it (wall)", "n": ra["count"],
                    **{k: ra[k] for k in ("p50", "p99", "max")}},
-                  {"what": "re-acquisition, whole frame (CPU time)", "n": ra["count"],
+                  {"what": "re-acquisition, each frame of it (CPU time)", "n": ra["count"],
                    **{k: rc[k] for k in ("p50", "p99", "max")}},
               ]}],
             machine_text=machine_text,
@@ -203,8 +223,10 @@ def main(argv: list[str] | None = None) -> int:
             setting=f"1280×720 rendered frames, sensor noise {a.noise:g} grey levels, quad_decimate "
                     f"{cfg.perception.quad_decimate:g}, whole-frame search at decimation "
                     f"{cfg.perception.search_decimate:g}; one pinned core, OpenCV and apriltag one thread; every "
-                    f"{a.reacquire_every}th frame searched whole (tags and puck forgotten). The frame period is "
-                    f"{1e3 / fps:.1f} ms; found after re-acquisition: {ra['found_frac']:.0%}. Puck error "
+                    f"{a.reacquire_every}th frame the tags and puck forgotten, then each frame timed until both are "
+                    f"found again (one whole-frame search a frame: the tags', then the puck's). The frame period "
+                    f"is {1e3 / fps:.1f} ms; found again: {ra['found_frac']:.0%}, within {ra['frames_max']} "
+                    f"frames. Puck error "
                     f"{out['puck_err_mm']['mean']} mm mean, {out['puck_err_mm']['max']} mm max; tilt error "
                     f"{out['tilt_err_deg']['mean']}° mean. Load average at the end "
                     f"{out['loadavg_1min_at_end']} (wall figures include other work on the core).",

@@ -146,7 +146,11 @@ class Estimator:
             self._base_failed or base_id not in self._held or self._frame_i % self.perc.base_tag_every_n == 0
         )
         self._frame_i += 1
+        tag_searches = self.tags.full_searches
         found = self.tags.detect(view, None if base_due else {self.cam.top_tag_id})
+        # one whole-frame search per frame, so that a frame fits its period on a slow core: a frame whose
+        # tags were searched everywhere leaves a lost puck's whole-frame search to the next one
+        puck_may_search_whole = self.tags.full_searches == tag_searches
         badly_fitted = [i for i, p in found.items() if not self.plausible.tag_ok(p)]
         for i in badly_fitted:  # a tag no pose fits is not seen (and not held for the next frames)
             del found[i]
@@ -182,7 +186,7 @@ class Estimator:
                 xy = ray_cast(uv, plate, self.cam, self.K)
                 return xy is not None and _inside_hexagon(xy, self.cfg.geometry.plate_side_m, 0.01)
 
-            px = self.puck.detect(view, plate, on_plate)
+            px = self.puck.detect(view, plate, on_plate, whole_frame=puck_may_search_whole)
         self.last_puck = px
         self.last_stage_ms = ((t_tags - t0) * 1e3, (time.perf_counter() - t_tags) * 1e3)  # tags, puck
         if px is not None:

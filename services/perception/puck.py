@@ -82,8 +82,10 @@ class PuckDetector:
         frame: RectifiedView | np.ndarray,
         plate: PlatePose | None,
         accept: Callable[[np.ndarray], bool] | None = None,
+        whole_frame: bool = True,
     ) -> PuckPixel | None:
-        """The puck's rim centre, or None. ``accept(uv)`` vets candidates (e.g. "its ray hits the plate")."""
+        """The puck's rim centre, or None. ``accept(uv)`` vets candidates (e.g. "its ray hits the plate");
+        ``whole_frame=False``: only around the last position (a lost puck is searched for on a later frame)."""
         if isinstance(frame, np.ndarray):
             frame = RectifiedView(frame, None)
         ok = accept or (lambda uv: True)
@@ -102,6 +104,9 @@ class PuckDetector:
             if hit is not None and not (ok(hit[0]) and self.looks_like_puck(frame, *hit)):
                 hit = None
         full = hit is None
+        if full and not whole_frame:
+            self._last_uv = None  # lost: the next frame that may search everywhere does
+            return None
         if full:
             self.full_searches += 1
             for coarse in self._search_full(frame, r_lo, r_hi, plate):

@@ -202,10 +202,12 @@ def test_a_recorded_video_is_a_camera_source(router, procs, tmp_path):
     f = frames.latest()
     assert frames.received >= 8 and (f.width, f.height) == (cfg.camera.width, cfg.camera.height)
     assert f.capture_stamp_ns in {m.capture_stamp_ns for m in got}  # the frame of a published state
-    assert all(m.valid for m in got)
+    # every state valid but the first, whose frame's whole-frame search was the tags' (the puck's is the next)
+    assert all(m.plate_valid for m in got) and all(m.valid for m in got[1:])
+    good = got[1:]
     # MJPG compression adds to the error: still within the tolerances on average
-    assert np.mean([np.degrees(np.abs(np.array(m.plate_rpy_rad) - rpy)) for m in got], axis=0).max() < 0.5
-    assert np.mean([np.hypot(m.puck_xy_m[0] - xy[0], m.puck_xy_m[1] - xy[1]) for m in got]) < 0.003
+    assert np.mean([np.degrees(np.abs(np.array(m.plate_rpy_rad) - rpy)) for m in good], axis=0).max() < 0.5
+    assert np.mean([np.hypot(m.puck_xy_m[0] - xy[0], m.puck_xy_m[1] - xy[1]) for m in good]) < 0.003
     # annotated snapshots for bring-up: only the newest are kept, each shows the found tags and puck
     shots = sorted(snaps.glob("perception-*.png"))
     assert 3 <= len(shots) <= 20

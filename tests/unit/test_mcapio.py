@@ -86,6 +86,10 @@ def test_jpeg_frames_give_perception_the_puck_and_plate_it_finds_on_the_raw_fram
             sizes.append(len(rec))
             back = mcapio.decode("frame", rec)
             assert (back.width, back.height, back.capture_stamp_ns) == (f.width, f.height, f.capture_stamp_ns)
+            if i == 0:  # the first frame finds the tags; the puck's whole-frame search is the next frame's
+                raw_est.process(img, f.capture_stamp_ns - 8_000_000)
+                jpeg_est.process(np.frombuffer(back.data, np.uint8).reshape(back.height, back.width),
+                                 f.capture_stamp_ns - 8_000_000)
             a = raw_est.process(img, f.capture_stamp_ns)
             b = jpeg_est.process(np.frombuffer(back.data, np.uint8).reshape(back.height, back.width),
                                  f.capture_stamp_ns)

@@ -37,6 +37,9 @@ def trajectory(n: int, seed: int = 0):
 
 
 def run(est, renderer, traj, t0_ns=1_000_000_000):
+    # a frame before the first: it finds the tags everywhere and leaves the puck's whole-frame search to
+    # the next frame (one whole-frame search a frame), so that every frame below has both
+    est.process(renderer.render(*traj[0][:2]), t0_ns - int(1e9 / FPS))
     states = []
     for i, (rpy, xy, _) in enumerate(traj):
         img = renderer.render(rpy, xy)
@@ -77,6 +80,8 @@ def test_lost_puck_is_flagged_and_found_again_anywhere(cfg, renderer):
     rpy = (2 * DEG, -1 * DEG, 0.0)
     t = 0
     s = est.process(renderer.render(rpy, (0.1, 0.1)), t)
+    assert s.plate_valid and not s.puck_valid  # the tags' whole-frame search took this frame's
+    s = est.process(renderer.render(rpy, (0.1, 0.1)), t + 8_000_000)
     assert s.puck_valid
     s = est.process(renderer.render(rpy, (0.1, 0.1), puck_visible=False), t + 16_000_000)
     assert s.plate_valid and not s.puck_valid
@@ -147,6 +152,8 @@ def test_lens_distortion_from_the_calibration_is_undone(cfg, renderer):
     for i, (rpy, xy, _) in enumerate(traj):
         img = cv2.remap(renderer.render(rpy, xy), ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR)
         a, b = with_dist.process(img, i), without.process(img, i)
+        if i == 0:  # the tags' whole-frame search: the puck's comes on the next frame
+            continue
         assert a.plate_valid and a.puck_valid
         err_with.append(np.hypot(*(np.array(a.puck_xy_m) - xy)))
         tilt_with.append(np.degrees(np.abs(np.array(a.plate_rpy_rad) - rpy)))
@@ -208,7 +215,8 @@ def test_a_puck_like_circle_off_the_plate_is_not_taken_for_the_puck(cfg, rendere
     for u, v in ((150, 620), (1180, 640)):  # coasters on the table, crisper than the real puck
         cv2.circle(img, (u, v), r_px + 4, 20, -1, cv2.LINE_AA)
         cv2.circle(img, (u, v), int(r_px * 0.76), 250, -1, cv2.LINE_AA)
-    s = est.process(img, 0)  # first frame: whole-frame search
+    est.process(img, 0)  # first frame: the tags' whole-frame search
+    s = est.process(img, 8_000_000)  # then the puck's
     assert s.puck_valid and np.hypot(s.puck_xy_m[0] - xy[0], s.puck_xy_m[1] - xy[1]) < 0.004
     hidden = renderer.render(rpy, xy, puck_visible=False)
     cv2.circle(hidden, (150, 620), r_px + 4, 20, -1, cv2.LINE_AA)
@@ -255,8 +263,9 @@ def test_the_rim_is_fitted_not_the_outline_at_the_walls(cfg, renderer):
         disc(img, uv + 0.3 * r_px * np.array([math.cos(out), math.sin(out)]), r_px, 60)  # the outline's bulge
         disc(img, uv, r_px, 48)  # the ring
         disc(img, uv, r_px * 0.76, 200)  # the ball
-        est.puck.reset()  # each frame from the whole-frame search
-        st = est.process(img, int(k * 1e9 / FPS))
+        est.process(img, int(k * 1e9 / FPS))  # the tags found (everywhere, if this tilt moved them far)
+        est.puck.reset()  # each frame's puck from the whole-frame search
+        st = est.process(img, int((k + 0.5) * 1e9 / FPS))
         assert st.puck_valid, k
         px_err.append(math.dist(est.last_puck.uv, uv))
         mm_err.append(math.dist(st.puck_xy_m, xy) * 1e3)

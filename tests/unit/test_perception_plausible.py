@@ -49,6 +49,8 @@ def test_a_strip_over_one_edge_of_the_top_tag_makes_the_plate_invalid_not_wrong(
     for i, (rpy, puck) in enumerate(_poses(16, 1)):
         img = r.render(rpy, puck)
         st = est.process(img, i * 16_666_667)
+        if not st.puck_valid:  # the tags were searched everywhere after the strip: the puck's turn is next
+            st = est.process(img, (i + 0.25) * 16_666_667)
         clean_valid += st.plate_valid and st.puck_valid
         locate.reset()
         corners = locate.detect(img.copy())[cfg.camera.top_tag_id].corners_px
