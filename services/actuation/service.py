@@ -47,7 +47,8 @@ from shared.config import Config
 log = logging.getLogger("softstewart.actuation")
 
 CHAIN_SERVICES = ("perception", "learner", "supervisor")  # whose death holds the plate at once
-LOOP_PERIOD_S = 0.005  # wake-up period when no command arrives: hold ramp, faults, telemetry
+LOOP_PERIOD_S = 0.005  # wake-up period while the hold ramp moves the plate: a smooth ramp to level
+IDLE_PERIOD_S = 0.025  # otherwise (the keep-alive's period at the default watchdog): waking every 5 ms took 2/3 of a core
 HOLD_REWRITE_S = 0.5  # a level plate's goals are re-sent this often (a rebooted servo forgets them)
 KEEPALIVE_FRACTION = 0.25  # the bus is never quiet longer than this fraction of the servos' bus watchdog
 FAULTS_PER_STEP = 8  # a flood of Fault messages cannot keep the loop from its commands and reads
@@ -459,12 +460,20 @@ class Actuation:
         self._last_admit_t = None  # hold level until a fresh command arrives
         self._last_write_t = -1e9
 
+    def _idle_s(self) -> float:
+        """How long the loop may sleep when nothing arrives: short only while the hold ramp is moving."""
+        ramping = self._mode is Mode.HOLD and bool(np.any(self.chain.tilt_rad))
+        return LOOP_PERIOD_S if ramping else IDLE_PERIOD_S
+
+    def _keepalive_due_w(self) -> float:
+        """The wall time at which ``keepalive`` will write (infinity when it has nothing to keep alive)."""
+        if not self.watchdog_units or not self.torque_on or not self.goal_ticks:
+            return float("inf")
+        return self._last_tx_w + KEEPALIVE_FRACTION * self.watchdog_units * 0.020
+
     def keepalive(self) -> None:
         """Re-send the goals when the bus has been quiet for a fraction of the servos' watchdog."""
-        if not self.watchdog_units or not self.torque_on or not self.goal_ticks:
-            return
-        quiet_s = KEEPALIVE_FRACTION * self.watchdog_units * 0.020
-        if self.wall() - self._last_tx_w >= quiet_s:
+        if self.wall() >= self._keepalive_due_w():
             try:
                 self.bus.write_goals(self.goal_ticks)
             except ServoBusError as e:
@@ -501,7 +510,7 @@ class Actuation:
         next_tel = self.wall()  # the wall's monotonic clock: no message can delay or stop these reads
         while not stop.is_set() and not self.bus_lost:
             w = self.wall()
-            if self._wake.wait(max(0.0, min(LOOP_PERIOD_S, next_tel - w))):
+            if self._wake.wait(max(0.0, min(self._idle_s(), next_tel - w, self._keepalive_due_w() - w))):
                 self._wake.clear()
             now = self.clock()
             writes = self.counters["commands"]

@@ -106,3 +106,60 @@ def test_a_late_poll_of_an_idle_line_still_fires_the_watchdog():
     emu.poll(0.02)
     emu.poll(0.15)  # 130 ms late, the line idle: 150 ms of silence against a 100 ms watchdog
     assert emu.watchdogs.trips == 1 and _read1(emu, 1, dx.ADDR_BUS_WATCHDOG, 0.16) == 0xFF
+
+
+def test_an_idle_actuation_sleeps_between_keepalives_and_never_leaves_the_bus_quiet():
+    """With no command, a level plate's loop wakes for the keep-alive and telemetry only (not every
+    5 ms: that took two-thirds of a core on a 2-core host), and the bus is never quiet longer than the
+    keep-alive's fraction of the servos' watchdog."""
+    import threading
+    import time
+
+    from services.actuation.dry_bus import FakeServoBus
+    from services.actuation.service import KEEPALIVE_FRACTION, Actuation
+    from shared.bus import open_session
+    from shared.config import load_config
+
+    cfg = load_config("center")
+    with open_session(connect=(), mode="peer") as session:
+        bus = FakeServoBus()
+        act = Actuation(cfg, bus, session, "idle")
+        tx: list[float] = []
+        for name in ("write_goals", "read"):
+            real = getattr(bus, name)
+
+            def logged(*a, _real=real, **k):
+                tx.append(time.monotonic())
+                return _real(*a, **k)
+
+            setattr(bus, name, logged)
+        steps = [0]
+        real_step = act.step
+
+        def counted(now):
+            steps[0] += 1
+            return real_step(now)
+
+        act.step = counted
+        stop = threading.Event()
+        try:
+            act.start()
+            t = threading.Thread(target=act.run, args=(stop,), daemon=True)
+            t.start()
+            time.sleep(0.3)  # the hold ramp (if any) and the first telemetry
+            s0, n0, t0 = steps[0], len(tx), time.monotonic()
+            time.sleep(1.0)
+            wakes, t1 = steps[0] - s0, time.monotonic()
+            stop.set()
+            t.join(timeout=5.0)
+        finally:
+            stop.set()
+            act.shutdown()
+            act.close()
+        quiet_s = KEEPALIVE_FRACTION * cfg.actuation.bus_watchdog_ms / 1000.0
+        window = [x for x in tx[n0:] if t0 <= x <= t1]
+        gaps = [b - a for a, b in zip(window, window[1:], strict=False)]
+        assert len(window) >= 0.5 / quiet_s, f"{len(window)} packets in 1 s"
+        # half the watchdog: a loaded host's late wake-ups stay far from stopping the servos
+        assert max(gaps) < 0.5 * cfg.actuation.bus_watchdog_ms / 1000.0, f"the bus was quiet {max(gaps):.3f} s"
+        assert wakes <= 60, f"{wakes} loop passes in 1 s with nothing to do"
