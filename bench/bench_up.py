@@ -114,15 +114,44 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--variant", action="append", default=None,
                     help="launcher options of one variant, space-separated (repeat to compare; default: none)")
+    ap.add_argument("--record", default=None, metavar="NAME",
+                    help="also write the figures to docs/results/records/NAME.json")
     a = ap.parse_args(argv)
+    from bench import results
+
+    if a.record is not None and not results.valid_id(a.record):
+        ap.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
+    machine_text = results.machine() if a.record else ""  # the load before the stack starts
     variants = [v.split() for v in (a.variant or [""])]
     rows = []
     for _ in range(a.rounds):
         for v in variants:
             rows.append(one(v, a.steps, a.warmup, timeout_s=300 + a.steps / 5))
-    print(json.dumps({"bench": "up", "cpu": cpu_model(), "cores": os.cpu_count(), "steps": a.steps,
-                      "rounds": a.rounds, "runs": rows}))
+    result = {"bench": "up", "cpu": cpu_model(), "cores": os.cpu_count(), "steps": a.steps,
+              "rounds": a.rounds, "runs": rows}
+    print(json.dumps(result))
+    if a.record:
+        record(a, sys.argv[1:] if argv is None else argv, result, machine_text)
     return 0
+
+
+def record(a, argv: list[str], result: dict, machine_text: str) -> None:
+    """The rounds as a record of the results page: misses, the plan's times and K, every service's CPU."""
+    from bench import results
+
+    names = sorted({n for r in result["runs"] for n in r["cpu_pct"]})
+    cols = [["run", "`just up`"], ["load", "Load before (1 min)"], ["steps", "Steps"],
+            ["misses", "Deadline misses per 1,000 steps"], ["p50", "Plan p50 (ms)"], ["p99", "Plan p99 (ms)"],
+            ["k", "K at the end"]] + [[n, f"{n} CPU (%)"] for n in names]
+    rows = [{"run": r["variant"], "load": r["load_avg_1min_before"], "steps": r["steps"],
+             "misses": r["misses_per_1000_steps"], "p50": r["plan_ms_p50"], "p99": r["plan_ms_p99"],
+             "k": r["samples"], **{n: r["cpu_pct"].get(n, "—") for n in names}} for r in result["runs"]]
+    setting = (f"`just up` with its defaults on a free port, {a.steps:,} control steps counted after the first "
+               f"{a.warmup}, the misses from the supervisor's record of LearnerStats (`learner.jsonl`), "
+               f"{a.rounds} round(s) per variant; CPU as % of one core over the counted steps.")
+    results.record(a.record, f"`just up`'s deadlines over {a.steps:,} steps",
+                   results.reproducible("python bench/bench_up.py", argv), [{"columns": cols, "rows": rows}],
+                   machine_text=machine_text, order=720, setting=setting, data={"raw": result})
 
 
 if __name__ == "__main__":
