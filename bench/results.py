@@ -245,11 +245,16 @@ def machine() -> str:
 
 
 def commit(repo: Path = REPO) -> str:
-    """The checked-out commit of ``repo`` (with ``+dirty`` when its tree has uncommitted changes)."""
+    """The checked-out commit of ``repo`` (with ``+dirty`` when its tree has uncommitted changes).
+
+    The results folder's own files (records, figures, kept runs) do not count: a sweep writing its
+    figures, or keeping a finished run, changes no code that measures anything.
+    """
     try:
         h = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
                            timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)docs/results"], cwd=repo,
                                capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -111,3 +111,26 @@ def test_bench_planner_records_its_figures(tmp_path, monkeypatch):
     assert "plan-smoke" in (tmp_path / "results.md").read_text()
     bad = CliRunner().invoke(app, ["bench", "planner", "--record", "Not An Id"])
     assert bad.exit_code == 2 and "--record" in bad.output
+
+
+def test_a_records_commit_counts_changed_code_but_not_the_results_folders_own_files(tmp_path):
+    if subprocess.run(["git", "--version"], capture_output=True).returncode != 0:
+        pytest.skip("no git")
+
+    def git(*a):
+        subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True,
+                       env={**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t",
+                            "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"})
+
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    (tmp_path / "docs" / "results" / "results.md").write_text("page\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "c")
+    clean = results.commit(tmp_path)
+    assert len(clean) == 40
+    (tmp_path / "docs" / "results" / "results.md").write_text("page, redrawn by a sweep\n")
+    assert results.commit(tmp_path) == clean
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert results.commit(tmp_path) == clean + "+dirty"
