@@ -48,7 +48,7 @@ log = logging.getLogger("softstewart.actuation")
 
 CHAIN_SERVICES = ("perception", "learner", "supervisor")  # whose death holds the plate at once
 LOOP_PERIOD_S = 0.005  # wake-up period while the hold ramp moves the plate: a smooth ramp to level
-IDLE_PERIOD_S = 0.025  # otherwise (the keep-alive's period at the default watchdog): waking every 5 ms took 2/3 of a core
+IDLE_PERIOD_S = 0.025  # otherwise: the keep-alive's period at the default watchdog; an idle loop has nothing to do sooner
 HOLD_REWRITE_S = 0.5  # a level plate's goals are re-sent this often (a rebooted servo forgets them)
 KEEPALIVE_FRACTION = 0.25  # the bus is never quiet longer than this fraction of the servos' bus watchdog
 FAULTS_PER_STEP = 8  # a flood of Fault messages cannot keep the loop from its commands and reads

@@ -109,9 +109,9 @@ def test_a_late_poll_of_an_idle_line_still_fires_the_watchdog():
 
 
 def test_an_idle_actuation_sleeps_between_keepalives_and_never_leaves_the_bus_quiet():
-    """With no command, a level plate's loop wakes for the keep-alive and telemetry only (not every
-    5 ms: that took two-thirds of a core on a 2-core host), and the bus is never quiet longer than the
-    keep-alive's fraction of the servos' watchdog."""
+    """With no command, a level plate's loop wakes for the keep-alive and telemetry only, not every
+    5 ms (its CPU is taken from the learner's on a 2-core host), and the bus is never quiet for
+    anywhere near the servos' watchdog."""
     import threading
     import time
 
