@@ -304,8 +304,7 @@ class PerceptionConfig(_Section):
 
     quad_decimate: PosFloat = 2.0
     # the whole-frame search's decimation (its hits are then refined in a window at quad_decimate):
-    # a lost tag is found again within one frame period on a slow core (a Zen 1 core needed 5 for that;
-    # the ~90 px tags are still ~18 px quads there, and are lost only from about 8)
+    # a lost tag is found again within one frame period on a slow core, the tags still large enough to decode
     search_decimate: PosFloat = 5.0
     nthreads: PosInt = 1
     quad_sigma: NonNegFloat = 0.0  # Gaussian blur before quad detection (apriltag)
