@@ -721,14 +721,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--services", default="router,sim,perception,actuation,supervisor,learner,launcher")
     ap.add_argument("--signals", default="KILL,TERM")
     ap.add_argument("--soak-s", type=float, default=0.0, help="then run this long and report RSS growth")
-    ap.add_argument("--record", default=None, metavar="NAME",
-                    help="also write the figures to docs/results/records/NAME.json")
-    argv = sys.argv[1:] if argv is None else argv
-    a = ap.parse_args(argv)
     from bench import results
 
-    if a.record is not None and not results.valid_id(a.record):
-        ap.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
+    results.add_record_option(ap)
+    argv = sys.argv[1:] if argv is None else argv
+    a = ap.parse_args(argv)
     machine_text = results.machine() if a.record else ""
     from shared.bus import Subscriber, open_session
 

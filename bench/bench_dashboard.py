@@ -4,12 +4,14 @@ and the learner's deadline misses in each case.
 Runs the simulated stack as separate processes (router, sim serve, perception,
 actuation, learner, supervisor, dashboard; the dashboard at the launcher's
 ``side_nice``, as `just up` starts it), starts a run (default: NN-MPPI at the
-centre preset, as `just up` does), then measures ``--seconds`` in each of three
-phases, ``--rounds`` times in turn: no page open; one headless Chromium page on
-the dashboard, the browser at the same priority as the services; the same page
-in a browser at ``--browser-nice`` (what the README tells a lab to do on a
-two-core rig host). Both browsers stay up, on a blank page, between their turns.
-Per phase:
+centre preset, as `just up` does), lets it run ``--warmup`` seconds uncounted,
+then measures ``--seconds`` in each of three phases, ``--rounds`` times: no page
+open; one headless Chromium page on the dashboard, the browser at the same
+priority as the services; the same page in a browser at ``--browser-nice`` (what
+the README tells a lab to do on a two-core rig host). Each round starts one phase
+later in that order, so a drift over the run (the replay buffer growing, a
+neighbour's load) falls on every phase alike. Both browsers stay up, on a blank
+page, between their turns. Per phase:
 
 * every service's CPU (user + system time from /proc, % of one core), the
   browser's by Chromium process type, and the page's main-thread time by kind
@@ -17,7 +19,8 @@ Per phase:
 * the camera frames per second the page drew and the bytes it received;
 * the learner's deadline misses (its LearnerStats) per 1000 control steps.
 
-    .venv/bin/python bench/bench_dashboard.py [--seconds 30] [--rounds 2] [--algo mppi] [--preset center]
+    .venv/bin/python bench/bench_dashboard.py [--seconds 30] [--rounds 3] [--algo mppi] [--preset center]
+        [--record NAME]
 
 CPU and load average are printed alongside: on a shared host the neighbours
 move the misses more than the page does, so compare the phases of one run.
@@ -39,6 +42,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench import results  # noqa: E402
 from bench.procstat import TICK, cpu_s, free_port  # noqa: E402
 from shared.bus import Subscriber, alive_services, open_session  # noqa: E402
 
@@ -74,14 +78,47 @@ def cpu_model() -> str:
     return platform.processor()
 
 
+# phase name: which browser shows the page (None: none does), in the first round's order
+PHASES: dict[str, int | None] = {"no_page": None, "one_page": 0, "one_page_niced_browser": 1}
+PHASE_TITLES = {"no_page": "No page open", "one_page": "One page, browser at the services' priority",
+                "one_page_niced_browser": "One page, browser niced"}
+
+
+def record(a, argv: list[str], result: dict, machine_text: str) -> None:
+    """The phases as a record of the results page: what the page costs and the control loop's misses beside it."""
+    cols = [["phase", "Phase"], ["seconds", "Seconds"], ["dashboard", "Dashboard CPU (%)"],
+            ["browser", "Browser CPU (%)"], ["learner", "Learner CPU (%)"], ["fps", "Page frames/s"],
+            ["kbs", "Page kB/s"], ["steps", "Steps"], ["misses", "Deadline misses per 1,000 steps"],
+            ["rounds", "Per round"]]
+    rows = []
+    for name, title in PHASE_TITLES.items():
+        t = result[name]
+        rows.append({"phase": title, "seconds": t["seconds"], "dashboard": t["dashboard_cpu_pct"],
+                     "browser": t["browser_cpu_pct"], "learner": t["services_cpu_pct"].get("learner", "—"),
+                     "fps": t["page_fps"], "kbs": t["page_kb_per_s"], "steps": t["steps"],
+                     "misses": t["deadline_misses_per_1000_steps"],
+                     "rounds": " / ".join(f"{m:g}" for m in t["deadline_misses_per_1000_steps_per_round"])})
+    setting = (f"The simulated stack as separate processes with a {a.algo} run at the {a.preset} preset, "
+               f"{a.warmup:g} s uncounted, then {a.rounds} round(s) of three {a.seconds:g}-s phases, each round "
+               f"starting one phase later; the dashboard at nice {result['dashboard_nice']}, the niced browser at "
+               f"nice {a.browser_nice}; CPU as % of one core, the misses from the learner's LearnerStats.")
+    results.record(a.record, "The dashboard's cost on the rig host, and the control loop beside it",
+                   results.reproducible("python bench/bench_dashboard.py", argv), [{"columns": cols, "rows": rows}],
+                   machine_text=machine_text, order=700, setting=setting, data={"raw": result})
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--algo", default="mppi")
     ap.add_argument("--preset", default="center")
-    ap.add_argument("--rounds", type=int, default=2, help="alternations of no page / one page / one niced page")
+    ap.add_argument("--rounds", type=int, default=3, help="alternations of no page / one page / one niced page")
+    ap.add_argument("--warmup", type=float, default=30.0, help="seconds of the run before the first phase")
     ap.add_argument("--browser-nice", type=int, default=10, help="niceness of the second browser")
-    a = ap.parse_args()
+    results.add_record_option(ap)
+    argv = sys.argv[1:]
+    a = ap.parse_args(argv)
+    machine_text = results.machine() if a.record else ""  # the load before the stack starts
     from services.launcher.service import DEFAULTS as UP_DEFAULTS
     from tests.browser import Browser, chromium
 
@@ -176,11 +213,12 @@ def main() -> int:
                     time.sleep(1.0)
                 return out
 
-            phases: dict[str, list[dict]] = {"no_page": [], "one_page": [], "one_page_niced_browser": []}
-            for _ in range(a.rounds):
-                phases["no_page"].append(phase(None))
-                phases["one_page"].append(phase(0))
-                phases["one_page_niced_browser"].append(phase(1))
+            time.sleep(a.warmup)
+            phases: dict[str, list[dict]] = {name: [] for name in PHASES}
+            for r in range(a.rounds):
+                for i in range(len(PHASES)):
+                    name, which = list(PHASES.items())[(i + r) % len(PHASES)]
+                    phases[name].append(phase(which))
             stats.close()
 
         def total(ph: list[dict]) -> dict:
@@ -204,15 +242,20 @@ def main() -> int:
                 "page_kb_per_s": round(sum(p["ws_bytes"] for p in ph) / t / 1e3, 1),
                 "steps": steps,
                 "deadline_misses_per_1000_steps": round(1000 * sum(p["misses"] for p in ph) / max(steps, 1), 1),
+                "deadline_misses_per_1000_steps_per_round": [round(1000 * p["misses"] / max(p["steps"], 1), 1)
+                                                             for p in ph],
                 "plan_ms_p99_per_phase": [round(p["plan_ms_p99"], 1) for p in ph],
             }
 
-        print(json.dumps({
+        result = {
             "bench": "dashboard", "cpu": cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(),
             "algo": a.algo, "preset": a.preset, "seconds_per_phase": a.seconds, "rounds": a.rounds,
-            "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
+            "warmup_s": a.warmup, "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
             **{k: total(v) for k, v in phases.items()},
-        }))
+        }
+        print(json.dumps(result))
+        if a.record:
+            record(a, argv, result, machine_text)
         return 0
     finally:
         for b in browsers:

@@ -65,8 +65,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", default=None, help="benchmark directory (default: runs/bench-<task>-<time>)")
     p.add_argument("--timeout-s", type=float, default=0, help="per-run wall limit; 0 = none")
     p.add_argument("--fresh", action="store_true", help="never reuse or resume existing run directories")
-    p.add_argument("--record", default=None, metavar="NAME",
-                   help="also write the figures to docs/results/records/NAME.json and regenerate the results page")
+    from bench.results import add_record_option
+
+    add_record_option(p, " and regenerate the results page")
     p.add_argument(
         "--profile", default="quick", choices=tuple(PROFILES), help="default sizes (flags override)"
     )
@@ -91,11 +92,6 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         p.error("--steps must be > 0")
     if a.jobs < 1:
         p.error("--jobs must be >= 1")
-    if a.record is not None:
-        from bench.results import valid_id
-
-        if not valid_id(a.record):
-            p.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
     if a.threads is None and a.jobs > 1:
         a.threads = 1  # parallel runs on one CPU must not each claim every core
     return a

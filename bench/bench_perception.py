@@ -47,14 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quad-sigma", type=float, default=None, help="perception.quad_sigma (default: the config's)")
     p.add_argument("--reacquire-every", type=int, default=10, help="forget everything every n-th frame (0: never)")
     p.add_argument("--bus", type=float, default=0.0, help="also run the service over a router for S seconds")
-    p.add_argument("--record", default=None, metavar="NAME",
-                   help="also write the figures to docs/results/records/NAME.json")
-    argv = sys.argv[1:] if argv is None else argv
-    a = p.parse_args(argv)
     from bench import results
 
-    if a.record is not None and not results.valid_id(a.record):
-        p.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
+    results.add_record_option(p)
+    argv = sys.argv[1:] if argv is None else argv
+    a = p.parse_args(argv)
     machine_text = results.machine() if a.record else ""
 
     allowed = sorted(os.sched_getaffinity(0))

@@ -114,13 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--variant", action="append", default=None,
                     help="launcher options of one variant, space-separated (repeat to compare; default: none)")
-    ap.add_argument("--record", default=None, metavar="NAME",
-                    help="also write the figures to docs/results/records/NAME.json")
-    a = ap.parse_args(argv)
     from bench import results
 
-    if a.record is not None and not results.valid_id(a.record):
-        ap.error(f"--record {a.record!r}: use lower-case letters, digits and '-'")
+    results.add_record_option(ap)
+    a = ap.parse_args(argv)
     machine_text = results.machine() if a.record else ""  # the load before the stack starts
     variants = [v.split() for v in (a.variant or [""])]
     rows = []

@@ -49,6 +49,19 @@ def valid_id(rec_id: str) -> bool:
     return bool(rec_id) and not set(rec_id) - ID_OK
 
 
+def record_id(text: str) -> str:
+    """argparse type of ``--record NAME``: a bad name is refused before the bench spends its minutes."""
+    if not valid_id(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: use lower-case letters, digits and '-'")
+    return text
+
+
+def add_record_option(ap: argparse.ArgumentParser, also: str = "") -> None:
+    """Every bench's ``--record NAME``: also write its figures as a record of the results page."""
+    ap.add_argument("--record", type=record_id, default=None, metavar="NAME",
+                    help=f"also write the figures to docs/results/records/NAME.json{also}")
+
+
 def check_record(rec: Any, where: str) -> dict:
     if not isinstance(rec, dict):
         raise ResultsError(f"{where}: a record is a JSON object")

@@ -134,3 +134,13 @@ def test_a_records_commit_counts_changed_code_but_not_the_results_folders_own_fi
     assert results.commit(tmp_path) == clean
     (tmp_path / "code.py").write_text("x = 2\n")
     assert results.commit(tmp_path) == clean + "+dirty"
+
+
+@pytest.mark.parametrize("bench", ["bench_up", "bench_chaos", "bench_perception", "bench_learning",
+                                   "bench_dashboard"])
+def test_every_bench_refuses_a_bad_record_name_before_it_measures(bench, tmp_path):
+    r = subprocess.run([sys.executable, f"bench/{bench}.py", "--record", "Not An Id"], cwd=REPO, capture_output=True,
+                       text=True, timeout=60, env={**os.environ, results.RESULTS_ENV: str(tmp_path)})
+    assert r.returncode == 2, r.stderr
+    assert "--record" in r.stderr and "lower-case letters" in r.stderr
+    assert not list(tmp_path.iterdir())  # nothing written
