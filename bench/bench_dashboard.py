@@ -1,10 +1,10 @@
 """What the dashboard costs on the rig host, as one JSON object: its CPU with and without a page open,
 and the learner's deadline misses in each case.
 
-Runs the simulated stack as separate processes (router, sim serve, perception,
-actuation, learner, supervisor, dashboard; the dashboard at the launcher's
-``side_nice``, as `just up` starts it), starts a run (default: NN-MPPI at the
-centre preset, as `just up` does), lets it run ``--warmup`` seconds uncounted,
+Starts `just up` (``python -m services.launcher``, every service as its own
+process, the dashboard at ``side_nice``, the default run with K sized to this
+machine; ``--up`` passes its own options) on a free port with its own runs
+directory, lets the run pass its first plans and ``--warmup`` seconds uncounted,
 then measures ``--seconds`` in each of three phases, ``--rounds`` times: no page
 open; one headless Chromium page on the dashboard, the browser at the same
 priority as the services; the same page in a browser at ``--browser-nice`` (what
@@ -17,9 +17,10 @@ page, between their turns. Per phase:
   browser's by Chromium process type, and the page's main-thread time by kind
   (script, layout, style; Performance.getMetrics);
 * the camera frames per second the page drew and the bytes it received;
-* the learner's deadline misses (its LearnerStats) per 1000 control steps.
+* the learner's deadline misses per 1000 control steps, from the run's own record of
+  LearnerStats (``learner.jsonl``).
 
-    .venv/bin/python bench/bench_dashboard.py [--seconds 30] [--rounds 3] [--algo mppi] [--preset center]
+    .venv/bin/python bench/bench_dashboard.py [--seconds 30] [--rounds 3] [--up 'side_nice=0']
         [--record NAME]
 
 CPU and load average are printed alongside: on a shared host the neighbours
@@ -31,11 +32,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -43,8 +41,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench import results  # noqa: E402
-from bench.procstat import TICK, cpu_s, free_port  # noqa: E402
-from shared.bus import Subscriber, alive_services, open_session  # noqa: E402
+from bench.bench_up import JustUp, cpu_model, last_stats  # noqa: E402
+from bench.procstat import TICK  # noqa: E402
 
 
 def browser_cpu_s(sid: int) -> dict[str, float]:
@@ -71,13 +69,6 @@ def browser_cpu_s(sid: int) -> dict[str, float]:
 PAGE_METRICS = ("TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration")
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
-
-
 # phase name: which browser shows the page (None: none does), in the first round's order
 PHASES: dict[str, int | None] = {"no_page": None, "one_page": 0, "one_page_niced_browser": 1}
 PHASE_TITLES = {"no_page": "No page open", "one_page": "One page, browser at the services' priority",
@@ -98,8 +89,9 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
                      "fps": t["page_fps"], "kbs": t["page_kb_per_s"], "steps": t["steps"],
                      "misses": t["deadline_misses_per_1000_steps"],
                      "rounds": " / ".join(f"{m:g}" for m in t["deadline_misses_per_1000_steps_per_round"])})
-    setting = (f"The simulated stack as separate processes with a {a.algo} run at the {a.preset} preset, "
-               f"{a.warmup:g} s uncounted, then {a.rounds} round(s) of three {a.seconds:g}-s phases, each round "
+    k = sorted({x for name in PHASES for x in result[name]["samples"]})
+    setting = (f"`just up` ({a.up or 'its defaults'}; K {', '.join(map(str, k))}), its run past step 30 and "
+               f"{a.warmup:g} s more uncounted, then {a.rounds} round(s) of three {a.seconds:g}-s phases, each round "
                f"starting one phase later; the dashboard at nice {result['dashboard_nice']}, the niced browser at "
                f"nice {a.browser_nice}; CPU as % of one core, the misses from the learner's LearnerStats.")
     results.record(a.record, "The dashboard's cost on the rig host, and the control loop beside it",
@@ -110,8 +102,7 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--algo", default="mppi")
-    ap.add_argument("--preset", default="center")
+    ap.add_argument("--up", default="", help="`just up`'s own key=value options, space-separated (default: none)")
     ap.add_argument("--rounds", type=int, default=3, help="alternations of no page / one page / one niced page")
     ap.add_argument("--warmup", type=float, default=30.0, help="seconds of the run before the first phase")
     ap.add_argument("--browser-nice", type=int, default=10, help="niceness of the second browser")
@@ -125,49 +116,10 @@ def main() -> int:
     if chromium() is None:  # not a failure of the code: `just bench` goes on to the next benchmark
         print(json.dumps({"bench": "dashboard", "skipped": "chromium is not installed (apt-get install chromium)"}))
         return 0
-    tmp = Path(tempfile.mkdtemp(prefix="softstewart-bench-dash-"))
-    port, dport = free_port(), free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    c = ["--connect", ep]
-    link = tmp / "ttyDXL"
-    runs = f'supervisor.runs_dir="{tmp / "runs"}"'
-    procs: dict[str, subprocess.Popen] = {}
-
-    def start(name, *args, nice: int = 0):
-        log = open(tmp / f"{name}.log", "wb")
-        pre = ["nice", "-n", str(nice)] if nice else []
-        procs[name] = subprocess.Popen([*pre, sys.executable, "-m", "services.cli", *args], cwd=REPO, stdout=log,
-                                       stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
-
     browsers = []
-    try:
-        start("router", "router", "--listen", ep)
-        time.sleep(1.0)
-        start("sim", "sim", "serve", "--servo-link", str(link), "--preset", a.preset, *c)
-        start("perception", "perception", "--preset", a.preset, *c)
-        start("supervisor", "supervisor", "--preset", a.preset, *c, "--set", runs)
-        start("learner", "learner", *c, "--set", runs)
-        start("dashboard", "dashboard", "--port", str(dport), "--preset", a.preset, *c,
-              nice=int(UP_DEFAULTS["side_nice"]))
-        deadline = time.monotonic() + 60
-        while not link.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        start("actuation", "actuation", "--port", str(link), "--preset", a.preset, "--sim-clock", *c)
-        with open_session(connect=[ep]) as sess:
-            want = {"sim", "perception", "actuation", "learner", "supervisor", "dashboard"}
-            deadline = time.monotonic() + 120
-            while not want <= alive_services(sess, "sim") and time.monotonic() < deadline:
-                time.sleep(0.5)
-            r = subprocess.run([sys.executable, "-m", "services.cli", "run", "start", "--algo", a.algo, "--preset",
-                                a.preset, *c, "--json"], cwd=REPO, capture_output=True, text=True, timeout=60)
-            if r.returncode != 0:
-                print(json.dumps({"error": f"run start failed: {r.stderr.strip()}"}))
-                return 1
-            stats = Subscriber(sess, "learner_stats", "sim")
-            deadline = time.monotonic() + 120  # past the agent's build and the run's first plans
-            while time.monotonic() < deadline and ((m := stats.latest()) is None or m.step < 30):
-                time.sleep(0.5)
-
+    with JustUp(a.up.split(), timeout_s=300) as up:
+        try:
+            up.wait_step(30)  # past the agent's build, K's sizing and the run's first plans
             browsers.append(Browser())
             browsers.append(Browser(nice=a.browser_nice))
             pages = [b.open("about:blank") for b in browsers]
@@ -178,9 +130,6 @@ def main() -> int:
                 got = {m["name"]: m["value"] for m in page.call("Performance.getMetrics")["metrics"]}
                 return {k: got.get(k, 0.0) for k in PAGE_METRICS}
 
-            def services_cpu() -> dict[str, float]:
-                return {n: cpu_s(p.pid) for n, p in procs.items()}
-
             def page_count(page, expr: str) -> float:
                 return page.eval(f"window.dash ? ({expr} || 0) : 0")
 
@@ -189,15 +138,15 @@ def main() -> int:
                 viewing = which is not None
                 page, browser = (pages[which], browsers[which]) if viewing else (pages[0], browsers[0])
                 if viewing:
-                    page.call("Page.navigate", {"url": f"http://127.0.0.1:{dport}/"})
+                    page.call("Page.navigate", {"url": f"http://127.0.0.1:{up.dashboard_port}/"})
                     page.wait("window.dash && dash.frames > 5", 30, "the page's first frames")
-                s0, c0, m0 = stats.latest(), services_cpu(), metrics(page)
+                s0, c0, m0 = last_stats(up.run_dir / "learner.jsonl"), up.cpu_s(), metrics(page)
                 b0 = {i: browser_cpu_s(b.proc.pid) for i, b in enumerate(browsers)}
                 f0, w0 = page_count(page, "dash.frames"), page_count(page, "dash.bytes")
                 t0 = time.monotonic()
                 time.sleep(a.seconds)
                 dt = time.monotonic() - t0
-                s1, c1, m1 = stats.latest(), services_cpu(), metrics(page)
+                s1, c1, m1 = last_stats(up.run_dir / "learner.jsonl"), up.cpu_s(), metrics(page)
                 bcpu: dict[str, float] = {}
                 for i, b in enumerate(browsers):
                     for k, v in browser_cpu_s(b.proc.pid).items():
@@ -206,8 +155,9 @@ def main() -> int:
                        "page_s": {k: m1[k] - m0[k] for k in PAGE_METRICS} if viewing else {},
                        "frames": (page_count(page, "dash.frames") - f0) if viewing else 0,
                        "ws_bytes": (page_count(page, "dash.bytes") - w0) if viewing else 0,
-                       "steps": s1.step - s0.step, "misses": s1.deadline_misses - s0.deadline_misses,
-                       "plan_ms_p99": s1.plan_ms_p99}
+                       "steps": s1["step"] - s0["step"],
+                       "misses": s1["deadline_misses"] - s0["deadline_misses"], "plan_ms_p99": s1["plan_ms_p99"],
+                       "samples": s1.get("samples")}
                 if viewing:
                     page.call("Page.navigate", {"url": "about:blank"})  # the websocket closes with the page
                     time.sleep(1.0)
@@ -219,56 +169,48 @@ def main() -> int:
                 for i in range(len(PHASES)):
                     name, which = list(PHASES.items())[(i + r) % len(PHASES)]
                     phases[name].append(phase(which))
-            stats.close()
 
-        def total(ph: list[dict]) -> dict:
-            t = sum(p["seconds"] for p in ph)
-            steps = sum(p["steps"] for p in ph)
+        finally:
+            for b in browsers:
+                b.close()
 
-            def pct(key: str) -> dict[str, float]:
-                names = sorted({n for p in ph for n in p[key]})
-                return {n: round(100 * sum(p[key].get(n, 0.0) for p in ph) / t, 1) for n in names}
+    def total(ph: list[dict]) -> dict:
+        t = sum(p["seconds"] for p in ph)
+        steps = sum(p["steps"] for p in ph)
 
-            svc = pct("cpu_s")
-            br = pct("browser_cpu_s")
-            return {
-                "seconds": round(t, 1),
-                "dashboard_cpu_pct": svc.get("dashboard", 0.0),
-                "browser_cpu_pct": round(sum(br.values()), 1),
-                "browser_cpu_pct_by_process": br,
-                "services_cpu_pct": svc,
-                "page_main_thread_pct": pct("page_s"),
-                "page_fps": round(sum(p["frames"] for p in ph) / t, 1),
-                "page_kb_per_s": round(sum(p["ws_bytes"] for p in ph) / t / 1e3, 1),
-                "steps": steps,
-                "deadline_misses_per_1000_steps": round(1000 * sum(p["misses"] for p in ph) / max(steps, 1), 1),
-                "deadline_misses_per_1000_steps_per_round": [round(1000 * p["misses"] / max(p["steps"], 1), 1)
-                                                             for p in ph],
-                "plan_ms_p99_per_phase": [round(p["plan_ms_p99"], 1) for p in ph],
-            }
+        def pct(key: str) -> dict[str, float]:
+            names = sorted({n for p in ph for n in p[key]})
+            return {n: round(100 * sum(p[key].get(n, 0.0) for p in ph) / t, 1) for n in names}
 
-        result = {
-            "bench": "dashboard", "cpu": cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(),
-            "algo": a.algo, "preset": a.preset, "seconds_per_phase": a.seconds, "rounds": a.rounds,
-            "warmup_s": a.warmup, "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
-            **{k: total(v) for k, v in phases.items()},
+        svc = pct("cpu_s")
+        br = pct("browser_cpu_s")
+        return {
+            "seconds": round(t, 1),
+            "dashboard_cpu_pct": svc.get("dashboard", 0.0),
+            "browser_cpu_pct": round(sum(br.values()), 1),
+            "browser_cpu_pct_by_process": br,
+            "services_cpu_pct": svc,
+            "page_main_thread_pct": pct("page_s"),
+            "page_fps": round(sum(p["frames"] for p in ph) / t, 1),
+            "page_kb_per_s": round(sum(p["ws_bytes"] for p in ph) / t / 1e3, 1),
+            "steps": steps,
+            "deadline_misses_per_1000_steps": round(1000 * sum(p["misses"] for p in ph) / max(steps, 1), 1),
+            "deadline_misses_per_1000_steps_per_round": [round(1000 * p["misses"] / max(p["steps"], 1), 1)
+                                                         for p in ph],
+            "plan_ms_p99_per_phase": [round(p["plan_ms_p99"], 1) for p in ph],
+            "samples": sorted({p["samples"] for p in ph if p["samples"]}),
         }
-        print(json.dumps(result))
-        if a.record:
-            record(a, argv, result, machine_text)
-        return 0
-    finally:
-        for b in browsers:
-            b.close()
-        for name in reversed(list(procs)):
-            p = procs[name]
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, 9)
-                    p.wait(5)
+
+    result = {
+        "bench": "dashboard", "cpu": cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(),
+        "up": a.up or "defaults", "seconds_per_phase": a.seconds, "rounds": a.rounds,
+        "warmup_s": a.warmup, "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
+        **{k: total(v) for k, v in phases.items()},
+    }
+    print(json.dumps(result))
+    if a.record:
+        record(a, argv, result, machine_text)
+    return 0
 
 
 if __name__ == "__main__":

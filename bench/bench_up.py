@@ -56,36 +56,67 @@ def last_stats(path: Path) -> dict | None:
     return None
 
 
-def one(variant: list[str], steps: int, warmup: int, timeout_s: float) -> dict:
-    tmp = Path(tempfile.mkdtemp(prefix="softstewart-bench-up-"))
-    runs = tmp / "runs"
-    out = open(tmp / "up.out", "w")
-    up = subprocess.Popen([sys.executable, "-m", "services.launcher", f"listen=tcp/127.0.0.1:{free_port()}",
-                           f"runs={runs}", f"dashboard={free_port()}", *variant], cwd=REPO, stdout=out,
-                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
-    load = os.getloadavg()[0]
-    try:
-        deadline = time.monotonic() + timeout_s
-        while "Ctrl-C" not in (tmp / "up.out").read_text():
-            if up.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"`just up` did not come up: {(tmp / 'up.out').read_text()[-2000:]}")
-            time.sleep(0.5)
-        kids = json.loads((runs / ".up" / "up.pid").read_text())["children"]
-        run_dir = next(d for d in runs.iterdir() if d.name != ".up")
-        log = run_dir / "learner.jsonl"
+class JustUp:
+    """`just up` (``python -m services.launcher``) on a free port with its own runs directory, as a context:
+    every service stopped in order (its Ctrl-C) on the way out, killed if it does not stop."""
 
-        def wait_step(n: int) -> dict:
-            while (st := last_stats(log)) is None or st["step"] < n:
-                if up.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"the run did not reach step {n}; see {tmp}")
+    def __init__(self, variant: list[str], timeout_s: float, dashboard_port: int | None = None):
+        self.variant, self.timeout_s = variant, timeout_s
+        self.dashboard_port = dashboard_port or free_port()
+
+    def __enter__(self) -> JustUp:
+        self.tmp = Path(tempfile.mkdtemp(prefix="softstewart-bench-up-"))
+        runs = self.tmp / "runs"
+        self.out = open(self.tmp / "up.out", "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.launcher", f"listen=tcp/127.0.0.1:{free_port()}",
+                                      f"runs={runs}", f"dashboard={self.dashboard_port}", *self.variant], cwd=REPO,
+                                     stdout=self.out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     start_new_session=True)
+        try:
+            self.deadline = time.monotonic() + self.timeout_s
+            while "Ctrl-C" not in (self.tmp / "up.out").read_text():
+                self._check("`just up` did not come up")
                 time.sleep(0.5)
-            return st
+            self.kids: dict[str, int] = json.loads((runs / ".up" / "up.pid").read_text())["children"]
+            self.run_dir = next(d for d in runs.iterdir() if d.name != ".up")
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
 
-        s0 = wait_step(warmup)
-        c0, t0 = {n: cpu_s(p) for n, p in kids.items()}, time.monotonic()
-        s1 = wait_step(s0["step"] + steps)
+    def _check(self, what: str) -> None:
+        if self.proc.poll() is not None or time.monotonic() > self.deadline:
+            raise RuntimeError(f"{what}: {(self.tmp / 'up.out').read_text()[-2000:]}")
+
+    def wait_step(self, n: int) -> dict:
+        """The run's LearnerStats once it is past step ``n``."""
+        while (st := last_stats(self.run_dir / "learner.jsonl")) is None or st["step"] < n:
+            self._check(f"the run did not reach step {n}")
+            time.sleep(0.5)
+        return st
+
+    def cpu_s(self) -> dict[str, float]:
+        return {n: cpu_s(p) for n, p in self.kids.items()}
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGINT)  # `just up`'s Ctrl-C: every service stopped in order
+        try:
+            self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+        self.out.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def one(variant: list[str], steps: int, warmup: int, timeout_s: float) -> dict:
+    load = os.getloadavg()[0]
+    with JustUp(variant, timeout_s) as up:
+        s0 = up.wait_step(warmup)
+        c0, t0 = up.cpu_s(), time.monotonic()
+        s1 = up.wait_step(s0["step"] + steps)
         dt = time.monotonic() - t0
-        c1 = {n: cpu_s(p) for n, p in kids.items()}
+        c1 = up.cpu_s()
         n = s1["step"] - s0["step"]
         return {
             "variant": " ".join(variant) or "defaults", "load_avg_1min_before": round(load, 1),
@@ -96,15 +127,6 @@ def one(variant: list[str], steps: int, warmup: int, timeout_s: float) -> dict:
             "samples": s1.get("samples"), "precision": s1.get("precision"),
             "cpu_pct": {k: round(100 * (c1[k] - c0[k]) / dt, 1) for k in c1},
         }
-    finally:
-        up.send_signal(signal.SIGINT)  # `just up`'s Ctrl-C: every service stopped in order
-        try:
-            up.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(up.pid, signal.SIGKILL)
-            up.wait(10)
-        out.close()
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> int:

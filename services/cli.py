@@ -40,6 +40,9 @@ for _mod in _AREAS:
 
 
 def main() -> None:
+    from shared.priority import follow_nice
+
+    follow_nice()  # a niced service or sweep in a session of its own: its nice must hold against the others
     app()
 
 

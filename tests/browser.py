@@ -18,6 +18,8 @@ import tempfile
 import threading
 import time
 
+from shared.priority import follow_nice
+
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--disable-extensions", "--mute-audio", "--window-size=1100,1000"]
@@ -55,6 +57,8 @@ class Browser:
         )
         os.close(to_chrome_r)
         os.close(from_chrome_w)
+        if nice:  # it leads its own session: without this its nice would not count against the services'
+            follow_nice(self.proc.pid)
         self._id = 0
         self._lock = threading.Lock()
         self._cond = threading.Condition()

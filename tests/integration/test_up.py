@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -70,6 +71,7 @@ def _gone(pid: int) -> bool:
 @pytest.mark.parametrize("how", ["ctrl-c", "just down"])
 def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(tmp_path, how):
     from shared.bus import Subscriber, open_session, request
+    from shared.priority import parse_autogroup
     from shared.topics import query_key
 
     port = free_port()
@@ -101,8 +103,21 @@ def test_up_starts_the_stack_and_a_run_and_stopping_ends_everything_torque_off(t
         for side in ("dashboard", *(["recorder"] if extra else [])):
             assert os.getpriority(os.PRIO_PROCESS, children[side]) == min(19, base + 10), side
         assert all(os.getpriority(os.PRIO_PROCESS, children[n]) == base for n in ("sim", "perception", "actuation"))
-        logs = subprocess.run([sys.executable, "-m", "services.cli", "logs", "--runs", str(runs), "-n", "50"],
-                              cwd=REPO, capture_output=True, text=True, timeout=30)
+        # each service leads its own session: under autogroup scheduling its session's share follows its nice
+        for side in ("dashboard", *(["recorder"] if extra else [])):
+            group = Path(f"/proc/{children[side]}/autogroup")
+            t_ag = time.monotonic() + 20
+            while (group.exists() and parse_autogroup(group.read_text()) != min(19, base + 10)
+                   and time.monotonic() < t_ag):
+                time.sleep(0.2)
+            assert not group.exists() or parse_autogroup(group.read_text()) == min(19, base + 10), side
+        t_logs = time.monotonic() + 60  # the dashboard, niced, writes its first line when the rest leave it time
+        while True:
+            logs = subprocess.run([sys.executable, "-m", "services.cli", "logs", "--runs", str(runs), "-n", "50"],
+                                  cwd=REPO, capture_output=True, text=True, timeout=30)
+            if "dashboard  | " in logs.stdout or time.monotonic() > t_logs:
+                break
+            time.sleep(1.0)
         assert logs.returncode == 0 and "supervisor | " in logs.stdout and "dashboard  | " in logs.stdout, logs
         with open_session(connect=[ep]) as s:
             truth = Subscriber(s, "truth", "sim")
