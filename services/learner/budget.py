@@ -10,7 +10,7 @@ transitions so ``update`` runs), never on the run's own agent, whose state the
 search must not touch.
 
 ``max_realtime_samples`` is the search (powers of two, then bisection);
-``DeadlineGuard`` is the pure rule that shrinks K when the misses rise.
+``DeadlineGuard`` is the pure rule that shrinks K when the misses rise, and grows it back when they hold.
 ``bench/planner.py`` reports the same search.
 """
 
@@ -215,21 +215,41 @@ def size_samples(
 
 
 class DeadlineGuard:
-    """Shrinks K when the control loop misses too many deadlines (pure: the service feeds it ticks).
+    """Shrinks K when the control loop misses too many deadlines, and grows it back when they hold
+    (pure: the service feeds it ticks).
 
     Over the last ``window`` acting ticks, more than ``max_miss_frac`` missed → K × ``shrink``
     (a multiple of 16, at least ``k_min``), then a fresh window, so one bad second costs one step.
+    After ``quiet_windows`` windows in a row without a single miss, K grows by the same factor, up to
+    ``ceiling`` (the K sized at start): a passing load (a browser starting, a compile) must not cost
+    the rest of the run its plan. A growth that the misses undo within one window doubles the quiet
+    time the next one waits for, so a machine that cannot hold the larger K pays a few misses ever
+    more rarely.
     """
 
-    def __init__(self, window: int = 200, max_miss_frac: float = 0.01, shrink: float = 0.8, k_min: int = 64):
+    def __init__(self, window: int = 200, max_miss_frac: float = 0.01, shrink: float = 0.8, k_min: int = 64,
+                 ceiling: int | None = None, quiet_windows: int = 10):
         self.window, self.max_miss_frac, self.shrink, self.k_min = window, max_miss_frac, shrink, k_min
+        self.ceiling = ceiling
+        self.quiet_ticks = quiet_windows * window  # ticks without a miss before K grows
         self._ticks: deque[bool] = deque(maxlen=window)
+        self._since_miss = 0
+        self._probation = 0  # ticks left in which a shrink undoes the last growth
 
     def tick(self, missed: bool, samples: int) -> int | None:
-        """Record one acting tick; a new, smaller K when the misses call for it, else None."""
+        """Record one acting tick; a new K when the misses call for a smaller one or have held off, else None."""
         self._ticks.append(bool(missed))
-        if len(self._ticks) < self.window or sum(self._ticks) <= self.max_miss_frac * self.window:
-            return None
-        self._ticks.clear()
-        k = max(self.k_min, int(samples * self.shrink) // 16 * 16)
-        return k if k < samples else None
+        self._since_miss = 0 if missed else self._since_miss + 1
+        self._probation = max(0, self._probation - 1)
+        if len(self._ticks) >= self.window and sum(self._ticks) > self.max_miss_frac * self.window:
+            self._ticks.clear()
+            if self._probation > 0:  # the last growth did not hold
+                self.quiet_ticks *= 2
+                self._probation = 0
+            k = max(self.k_min, int(samples * self.shrink) // 16 * 16)
+            return k if k < samples else None
+        if self.ceiling is not None and samples < self.ceiling and self._since_miss >= self.quiet_ticks:
+            self._since_miss = 0
+            self._probation = self.window
+            return min(self.ceiling, -(-int(samples / self.shrink) // 16) * 16)
+        return None

@@ -457,7 +457,7 @@ class LearnerService:
         if self._snapshot and cfg.learner.samples == 0:
             from services.learner.budget import DeadlineGuard
 
-            self._guard = DeadlineGuard()
+            self._guard = DeadlineGuard(ceiling=agent.samples)  # the K sized at start is as far as it grows back
         else:
             self._guard = None
         self.chain = TransitionChain(cfg.reward)
@@ -713,9 +713,12 @@ class LearnerService:
             self.stats.deadline_misses += 1
         if self._guard is not None:
             k = self._guard.tick(missed, self.agent.samples)
-            if k is not None:
+            if k is not None and k < self.agent.samples:
                 self.agent.set_samples(k)
                 log.warning("deadline misses rose: planning with K = %d from now on", k)
+            elif k is not None:
+                self.agent.set_samples(k)
+                log.info("deadlines held for %d steps: planning with K = %d again", self._guard.quiet_ticks, k)
         self.stats.acted += 1
         self._last_state_seq = state.seq
         self._mode = "train" if d.explore else "eval"

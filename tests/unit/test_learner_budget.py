@@ -66,3 +66,32 @@ def test_the_search_sizes_k_to_the_period():
     # a period no plan can hold: the smallest K, and the record says why
     hard = size_samples(cfg.learner, cfg.compute, "fp32", rate_hz=1e6, iters=2)
     assert hard["samples"] == 16 and not any(t["ok"] for t in hard["tried"])
+
+
+def _first_change(g, missed: bool, samples: int, ticks: int):
+    """(tick number from 1, new K) of the first change the guard asks for in ``ticks`` ticks, or None."""
+    for i in range(1, ticks + 1):
+        if (k := g.tick(missed, samples)) is not None:
+            return i, k
+    return None
+
+
+def test_k_grows_back_to_its_start_size_after_a_passing_load_and_backs_off_when_it_cannot_hold():
+    g = DeadlineGuard(window=10, max_miss_frac=0.0, shrink=0.5, k_min=64, ceiling=512, quiet_windows=2)
+    # a burst of misses (a browser starting): K halves once the window has seen them
+    assert _first_change(g, True, 512, 10) == (10, 256)
+    # two whole windows without a miss: back to the start size, never above it
+    assert _first_change(g, False, 256, 100) == (20, 512)
+    assert _first_change(g, False, 512, 100) is None
+    # a miss long after the growth: K shrinks, and the next growth waits the usual 20 ticks
+    assert _first_change(g, True, 512, 10) == (1, 256)
+    assert _first_change(g, False, 256, 100) == (20, 512)
+    # a growth the misses undo at once: the next one waits twice as long
+    assert _first_change(g, True, 512, 10) == (1, 256)
+    assert _first_change(g, False, 256, 100) == (40, 512)
+
+
+def test_without_a_ceiling_the_guard_only_shrinks():
+    g = DeadlineGuard(window=10, max_miss_frac=0.0, shrink=0.5, k_min=64)
+    assert [g.tick(True, 512) for _ in range(10)][-1] == 256
+    assert all(g.tick(False, 256) is None for _ in range(1000))
