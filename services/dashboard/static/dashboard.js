@@ -270,11 +270,16 @@ function drawPlot() {
   const X = (st) => L + ((st - x0) / (x1 - x0)) * W;
   const YE = (e) => T + Hh - (e / eMax) * Hh;
   const YR = (r) => T + Hh - ((r - rMin) / (rMax - rMin)) * Hh;
+  const rowEnd = [-Infinity, -Infinity, -Infinity, -Infinity];  // labels of marks close together stack in rows
   for (const m of D.marks) {
     if (m.step < x0) continue;
+    const x = X(m.step);
     g.strokeStyle = MARK_COLOURS[m.kind] || "#999"; g.lineWidth = 1; g.setLineDash([3, 3]);
-    g.beginPath(); g.moveTo(X(m.step), T); g.lineTo(X(m.step), T + Hh); g.stroke(); g.setLineDash([]);
-    g.fillStyle = g.strokeStyle; g.fillText(m.kind, X(m.step) + 2, T + 10);
+    g.beginPath(); g.moveTo(x, T); g.lineTo(x, T + Hh); g.stroke(); g.setLineDash([]);
+    const row = rowEnd.findIndex((end) => x + 2 > end + 4);
+    if (row < 0) continue;  // four labels deep already: the line alone marks it
+    g.fillStyle = g.strokeStyle; g.fillText(m.kind, x + 2, T + 10 + 12 * row);
+    rowEnd[row] = x + 2 + g.measureText(m.kind).width;
   }
   const line = (idx, Y, colour) => {
     g.strokeStyle = colour; g.lineWidth = 1.2; g.beginPath(); let on = false;
