@@ -41,8 +41,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench import results  # noqa: E402
-from bench.bench_up import JustUp, cpu_model, last_stats  # noqa: E402
-from bench.procstat import TICK  # noqa: E402
+from bench.bench_up import JustUp, last_stats  # noqa: E402
+from bench.procstat import TICK, cpu_model  # noqa: E402
 
 
 def browser_cpu_s(sid: int) -> dict[str, float]:

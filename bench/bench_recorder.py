@@ -22,19 +22,13 @@ import io
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+from bench.procstat import cpu_model  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

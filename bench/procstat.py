@@ -1,12 +1,21 @@
-"""What the benches read about the processes they start: CPU seconds from /proc, a free TCP port."""
+"""What the benches read about the processes they start and the machine: CPU seconds from /proc, a free
+TCP port, the CPU's model name."""
 
 from __future__ import annotations
 
 import os
+import platform
 import socket
 from pathlib import Path
 
 TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor()
 
 
 def free_port() -> int:
