@@ -23,6 +23,44 @@ MARKS_KEPT = 500
 ALERTS_KEPT = 20
 
 
+class FrameThrottle:
+    """The camera view's share of the rig host: its frame rate scaled down while the control loop misses deadlines.
+
+    Fed the learner's cumulative (step, deadline misses): over each ``window_steps`` control steps, more
+    than ``max_miss_frac`` of them missed halves the scale (down to ``min_scale``), and ``quiet_windows``
+    windows in a row without a miss double it back (up to 1). On a two-core rig host the page's frames
+    (scaled and JPEG-encoded here, decoded and drawn by the browser) are the part of the page that costs,
+    and the loop's deadlines come first; the plots and panels are not thinned.
+    """
+
+    def __init__(self, window_steps: int = 50, max_miss_frac: float = 0.02, min_scale: float = 0.125,
+                 quiet_windows: int = 3):
+        self.window_steps, self.max_miss_frac = window_steps, max_miss_frac
+        self.min_scale, self.quiet_windows = min_scale, quiet_windows
+        self.scale = 1.0
+        self._start: tuple[int, int] | None = None  # (step, misses) at the window's start
+        self._quiet = 0
+
+    def update(self, step: int, misses: int) -> float:
+        """The scale after the learner's latest (step, misses); a step or count going back (a new run,
+        a restarted learner) starts a fresh window."""
+        if self._start is None or step < self._start[0] or misses < self._start[1]:
+            self._start = (step, misses)
+            return self.scale
+        steps, missed = step - self._start[0], misses - self._start[1]
+        if missed > self.max_miss_frac * self.window_steps:  # no need to wait for the window's end
+            self.scale = max(self.min_scale, self.scale / 2)
+            self._quiet = 0
+            self._start = (step, misses)
+        elif steps >= self.window_steps:
+            self._quiet = self._quiet + 1 if missed == 0 else 0
+            if self._quiet >= self.quiet_windows and self.scale < 1.0:
+                self.scale = min(1.0, self.scale * 2)
+                self._quiet = 0
+            self._start = (step, misses)
+        return self.scale
+
+
 class Board:
     """The live picture of one rig: latest messages, the puck's path, the per-step error and reward series."""
 
@@ -46,6 +84,7 @@ class Board:
         self._bin_err = 0.0
         self._bin_n = 0
         self.counts: dict[str, int] = {}
+        self.throttle = FrameThrottle()
 
     # -- messages (zenoh's threads) ------------------------------------------------------------
     def _count(self, name: str) -> None:
@@ -109,6 +148,7 @@ class Board:
         with self._lock:
             self._count("learner_stats")
             self.stats = m
+            self.throttle.update(m.step, m.deadline_misses)
 
     def on_run_event(self, m: s.RunEvent) -> None:
         with self._lock:
@@ -159,8 +199,14 @@ class Board:
                 "schedule": s.to_dict(sch) if sch is not None else None,
                 "telemetry": s.to_dict(tel) if tel is not None else None,
                 "learner": s.to_dict(ls) if ls is not None else None,
+                "frame_scale": self.throttle.scale,
             }
         return out
+
+    def frame_scale(self) -> float:
+        """What share of its asked-for frame rate a page gets now (see ``FrameThrottle``)."""
+        with self._lock:
+            return self.throttle.scale
 
     def counts_now(self) -> dict[str, int]:
         with self._lock:

@@ -282,7 +282,8 @@ def make_app(dash: Dashboard, fps: float = 15.0, token: str = ""):
                     fr = await loop.run_in_executor(None, dash.encoded_frame)
                     if fr is not None and fr[0] != sent_frame:
                         sent_frame = fr[0]
-                        next_frame = now + rate["period"]
+                        # fewer frames while the control loop misses its deadlines (FrameThrottle)
+                        next_frame = now + rate["period"] / dash.board.frame_scale()
                         await ws.send_bytes(fr[1])
                 if now >= next_snap:
                     next_snap = now + 1.0 / SNAPSHOT_HZ

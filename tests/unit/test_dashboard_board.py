@@ -69,3 +69,34 @@ def test_rates_are_messages_per_second_over_the_window():
     assert r.update({"state": 60}) == {"state": 60.0}
     t[0] = 3.0
     assert r.update({"state": 180}) == {"state": 60.0}
+
+
+def test_the_camera_view_thins_its_frames_while_the_loop_misses_deadlines_and_recovers_when_it_holds():
+    from services.dashboard.hub import FrameThrottle
+
+    t = FrameThrottle(window_steps=50, max_miss_frac=0.02, min_scale=0.125, quiet_windows=3)
+    assert t.update(0, 0) == 1.0
+    assert t.update(50, 1) == 1.0  # one miss in 50 steps is within budget
+    assert t.update(60, 3) == 0.5  # two more, ten steps on: halved at once
+    assert t.update(70, 6) == 0.25
+    for m in (9, 12, 15, 18):
+        t.update(80, m)
+    assert t.scale == 0.125  # never below the floor
+    # three whole windows without a miss double it back, one step at a time
+    step = 80
+    for want in (0.25, 0.5, 1.0):
+        for _ in range(3):
+            step += 50
+            t.update(step, 18)
+        assert t.scale == want
+    assert t.update(step + 500, 18) == 1.0
+    # a new run (the step goes back) starts a fresh window, not a burst of misses
+    assert t.update(3, 0) == 1.0 and t.update(40, 0) == 1.0
+
+
+def test_the_page_is_told_how_thin_its_frames_are():
+    b = Board()
+    b.on_learner_stats(s.LearnerStats(step=10, deadline_misses=0))
+    assert b.snapshot(0, -1, -1)["frame_scale"] == 1.0
+    b.on_learner_stats(s.LearnerStats(step=20, deadline_misses=5))
+    assert b.snapshot(0, -1, -1)["frame_scale"] == 0.5 == b.frame_scale()

@@ -165,7 +165,9 @@ function drawCamera() {
   D.frames++;
   const f = D.frame, det = f.det, s = D.snap;
   const k = f.w / f.src_w;
-  setText("cam-info", `${f.src_w}×${f.src_h}`);
+  const scale = s && s.frame_scale < 1 ? s.frame_scale : 1;
+  setText("cam-info", `${f.src_w}×${f.src_h}` + (scale < 1
+    ? ` · frames at ${Math.round(scale * 100)} %: the control loop is missing deadlines` : ""));
   if (!det) return;
   g.lineWidth = 2;
   const valid = s && s.state && s.state.plate_valid;
