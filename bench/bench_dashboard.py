@@ -7,8 +7,8 @@ machine; ``--up`` passes its own options) on a free port with its own runs
 directory, lets the run pass its first plans and ``--warmup`` seconds uncounted,
 then measures ``--seconds`` in each of three phases, ``--rounds`` times: no page
 open; one headless Chromium page on the dashboard, the browser at the same
-priority as the services; the same page in a browser at ``--browser-nice`` (what
-the README tells a lab to do on a two-core rig host). Each round starts one phase
+priority as the services; the same page in a browser at ``--browser-nice``, its
+session's autogroup too (what the README tells a lab to do on a two-core rig host). Each round starts one phase
 later in that order, so a drift over the run (the replay buffer growing, a
 neighbour's load) falls on every phase alike. Both browsers stay up, on a blank
 page, between their turns. Per phase:
@@ -116,6 +116,8 @@ def main() -> int:
     if chromium() is None:  # not a failure of the code: `just bench` goes on to the next benchmark
         print(json.dumps({"bench": "dashboard", "skipped": "chromium is not installed (apt-get install chromium)"}))
         return 0
+    up_opts = dict(o.split("=", 1) for o in a.up.split() if "=" in o)
+    side_nice = int(up_opts.get("side_nice", UP_DEFAULTS["side_nice"]))
     browsers = []
     with JustUp(a.up.split(), timeout_s=300) as up:
         try:
@@ -204,7 +206,7 @@ def main() -> int:
     result = {
         "bench": "dashboard", "cpu": cpu_model(), "cores": os.cpu_count(), "load_avg": os.getloadavg(),
         "up": a.up or "defaults", "seconds_per_phase": a.seconds, "rounds": a.rounds,
-        "warmup_s": a.warmup, "dashboard_nice": int(UP_DEFAULTS["side_nice"]), "browser_nice": a.browser_nice,
+        "warmup_s": a.warmup, "dashboard_nice": side_nice, "browser_nice": a.browser_nice,
         **{k: total(v) for k, v in phases.items()},
     }
     print(json.dumps(result))
