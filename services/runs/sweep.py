@@ -162,8 +162,9 @@ class _Child:
             self.p.send_signal(signal.SIGTERM)
 
     def stop(self, timeout_s: float) -> int | None:
-        """SIGTERM (the run checkpoints), wait, then SIGKILL its process group."""
-        rc = stop_process(self.p, timeout_s, kill_wait_s=10)
+        """After ``terminate`` (the run checkpoints): wait, then SIGKILL its process group. No second SIGTERM:
+        the trainer takes one as "stop now", without the checkpoint."""
+        rc = stop_process(self.p, timeout_s, kill_wait_s=10, terminate=False)
         self.close()
         return rc
 
