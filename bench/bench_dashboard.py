@@ -42,7 +42,7 @@ sys.path.insert(0, str(REPO))
 
 from bench import results  # noqa: E402
 from bench.bench_up import JustUp, last_stats  # noqa: E402
-from bench.procstat import TICK, cpu_model  # noqa: E402
+from bench.procstat import cpu_model, fields_cpu_s, stat_fields  # noqa: E402
 
 
 def browser_cpu_s(sid: int) -> dict[str, float]:
@@ -51,17 +51,17 @@ def browser_cpu_s(sid: int) -> dict[str, float]:
     for p in Path("/proc").iterdir():
         if not p.name.isdigit():
             continue
+        f = stat_fields(int(p.name))
+        if f is None or int(f[3]) != sid:
+            continue
         try:
-            f = (p / "stat").read_text().rsplit(")", 1)[1].split()
-            if int(f[3]) != sid:
-                continue
             cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
         m = re.search(r"--type=(\S+)", cmd)  # Chromium rewrites its children's command lines: no NULs to split on
         kind = m.group(1) if m else "browser"
         kind = "gpu" if kind == "gpu-process" else kind
-        out[kind] = out.get(kind, 0.0) + (int(f[11]) + int(f[12])) / TICK
+        out[kind] = out.get(kind, 0.0) + fields_cpu_s(f)
     return out
 
 

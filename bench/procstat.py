@@ -32,7 +32,12 @@ def stat_fields(pid: int) -> list[str] | None:
         return None
 
 
+def fields_cpu_s(f: list[str]) -> float:
+    """User + system CPU seconds in a process's ``stat_fields``."""
+    return (int(f[11]) + int(f[12])) / TICK
+
+
 def cpu_s(pid: int) -> float:
     """User + system CPU seconds of process ``pid`` so far (0 if it is gone)."""
     f = stat_fields(pid)
-    return 0.0 if f is None else (int(f[11]) + int(f[12])) / TICK
+    return 0.0 if f is None else fields_cpu_s(f)

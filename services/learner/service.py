@@ -713,12 +713,13 @@ class LearnerService:
             self.stats.deadline_misses += 1
         if self._guard is not None:
             k = self._guard.tick(missed, self.agent.samples)
-            if k is not None and k < self.agent.samples:
+            if k is not None:
+                grew = k > self.agent.samples
                 self.agent.set_samples(k)
-                log.warning("deadline misses rose: planning with K = %d from now on", k)
-            elif k is not None:
-                self.agent.set_samples(k)
-                log.info("deadlines held for %d steps: planning with K = %d again", self._guard.quiet_ticks, k)
+                if grew:
+                    log.info("deadlines held for %d steps: planning with K = %d again", self._guard.quiet_ticks, k)
+                else:
+                    log.warning("deadline misses rose: planning with K = %d from now on", k)
         self.stats.acted += 1
         self._last_state_seq = state.seq
         self._mode = "train" if d.explore else "eval"
