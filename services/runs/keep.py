@@ -11,12 +11,21 @@ reported on and counted in the tables but not trained further. A later sweep
 with the same KEEP restores a kept run into its folder instead of training it
 again.
 
+A run that is not finished yet is *parked* there instead (``park_run``): its
+config.toml, its newest complete checkpoint and its training log up to that
+checkpoint, byte for byte (gzipped). A 100,000-step run takes longer than
+what is left of most sessions, and without this a session's part of it was
+lost with the machine. A later sweep puts a parked run back (``unpark_run``)
+and resumes it from that checkpoint; once it finishes, its kept copy replaces
+the parked one.
+
 A copy is made under a temporary name and renamed into place, so a kept run is
 whole or absent, never half of one.
 """
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import shutil
@@ -153,6 +162,94 @@ def restore_run(kept: Path, run_dir: Path) -> Path:
             rundir.atomic_write(tmp / name, (src / name).read_bytes())
 
     return _copy_into(run_dir, fill)
+
+
+# -- parked runs: an unfinished run's newest checkpoint (I/O) ------------------------------------------
+def checkpoint_step(owner: Path) -> int | None:
+    """The step of the newest complete checkpoint in ``owner`` (a run directory or a parked run), or None."""
+    ck = rundir.latest_checkpoint(owner)
+    if ck is None:
+        return None
+    try:
+        return int(rundir.open_checkpoint(ck).meta["step"])
+    except (rundir.RunDirError, KeyError, TypeError, ValueError):
+        return None
+
+
+def parked_step(dest: Path, steps: int | None = None) -> int | None:
+    """The step of the run parked at ``dest`` (``park_run``), or None: nothing parked there whole, or
+    (given ``steps``) a run of another length parked there (another sweep's, as with ``usable``)."""
+    dest = Path(dest)
+    if (dest / rundir.SUMMARY).exists() or not (dest / rundir.METRICS_GZ).is_file():
+        return None
+    if steps is not None and train_steps(dest) != steps:
+        return None
+    return checkpoint_step(dest)
+
+
+def train_steps(run_dir: Path) -> int | None:
+    """The training length ``run_dir``'s config.toml asks for, or None (no config there, or unreadable)."""
+    import tomllib
+
+    try:
+        return int(tomllib.loads((Path(run_dir) / rundir.CONFIG).read_text())["task"]["train_steps"])
+    except (OSError, ValueError, KeyError, TypeError, tomllib.TOMLDecodeError):
+        return None
+
+
+def _put_checkpoint(owner: Path, name: str, files: dict[str, bytes]) -> None:
+    box = owner / rundir.CHECKPOINTS / name
+    box.mkdir(parents=True)
+    for f, data in files.items():
+        rundir.atomic_write(box / f, data)
+    rundir.atomic_write(owner / rundir.CHECKPOINTS / rundir.LATEST, name + "\n")
+
+
+def park_run(run_dir: Path, dest: Path) -> int | None:
+    """Park the unfinished run at ``run_dir`` in ``dest``: its config, its newest checkpoint and its
+    log up to that checkpoint. Returns the step parked, or None when the run has no checkpoint yet or
+    ``dest`` parks that step already. The train may go on writing meanwhile: what is copied is
+    complete (a checkpoint is whole once ``latest`` names it, and the log's first ``metrics_bytes``
+    bytes were synced before it was written)."""
+    src = Path(run_dir)
+    ck = rundir.latest_checkpoint(src)
+    if ck is None:
+        return None
+    meta = rundir.open_checkpoint(ck).meta
+    step, size = int(meta["step"]), int(meta["metrics_bytes"])
+    if parked_step(dest) == step:
+        return None
+    config = (src / rundir.CONFIG).read_bytes()
+    files = {p.name: p.read_bytes() for p in ck.iterdir() if p.is_file()}
+    with open(src / rundir.METRICS, "rb") as f:
+        log = f.read(size)
+    if len(log) != size:
+        raise ValueError(f"{src / rundir.METRICS} is shorter than its checkpoint says ({len(log)} < {size} bytes)")
+
+    def fill(tmp: Path) -> None:
+        rundir.atomic_write(tmp / rundir.CONFIG, config)
+        _put_checkpoint(tmp, ck.name, files)
+        rundir.atomic_write(tmp / rundir.METRICS_GZ, gzip.compress(log, mtime=0))
+
+    _copy_into(dest, fill)
+    return step
+
+
+def unpark_run(parked: Path, run_dir: Path) -> int:
+    """Put the run parked at ``parked`` in place of ``run_dir``, ready for ``train --resume``; its step."""
+    src = Path(parked)
+    step = parked_step(src)
+    if step is None:
+        raise ValueError(f"{src} parks no whole run")
+    ck = rundir.latest_checkpoint(src)
+
+    def fill(tmp: Path) -> None:
+        rundir.atomic_write(tmp / rundir.CONFIG, (src / rundir.CONFIG).read_bytes())
+        _put_checkpoint(tmp, ck.name, {p.name: p.read_bytes() for p in ck.iterdir() if p.is_file()})
+        rundir.atomic_write(tmp / rundir.METRICS, gzip.decompress((src / rundir.METRICS_GZ).read_bytes()))
+
+    _copy_into(run_dir, fill)
+    return step
 
 
 def same(run_dir: Path, dest: Path) -> bool:

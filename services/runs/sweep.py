@@ -49,6 +49,9 @@ from shared.process import stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 SWEEP_FILE = "sweep.json"
+#: how often a running run's newest checkpoint is parked in KEEP: a session cut off without warning
+#: loses at most this much of each run once the parked copies are committed
+PARK_EVERY_S = 600.0
 
 
 def inspect(run: rp.Run, sweep: Path) -> str:
@@ -195,7 +198,7 @@ class Sweep:
 
     def __init__(self, sweep: Path, runs: list[rp.Run], opts: rp.Options, jobs: int = 1,
                  stream: TextIO | None = sys.stderr, stop_timeout_s: float = 120.0, poll_s: float = 0.5,
-                 keep: Path | None = None):
+                 keep: Path | None = None, park_every_s: float = PARK_EVERY_S):
         if jobs < 1:
             raise rp.ReproduceError("--jobs must be >= 1")
         self.sweep = Path(sweep)
@@ -206,6 +209,7 @@ class Sweep:
         self.stop_timeout_s = stop_timeout_s
         self.poll_s = poll_s
         self.keep = None if keep is None else Path(keep)
+        self.park_every_s = park_every_s
         self._stop = threading.Event()
 
     def say(self, text: str) -> None:
@@ -238,11 +242,16 @@ class Sweep:
         out = []
         for run in self.runs:
             state = "busy" if self.busy(run) else inspect(run, self.sweep)
-            if state not in ("done", "busy") and self.keep is not None \
-                    and kp.usable(kp.kept_summary(run.dir(self.keep)), run.steps):
-                state = "kept"
-            args = [] if state in ("done", "busy", "kept") else rp.train_args(run, run.dir(self.sweep), state,
-                                                                              self.opts)
+            if state not in ("done", "busy") and self.keep is not None:
+                if kp.usable(kp.kept_summary(run.dir(self.keep)), run.steps):
+                    state = "kept"
+                else:
+                    parked = kp.parked_step(run.dir(self.keep), run.steps)
+                    own = kp.checkpoint_step(run.dir(self.sweep)) if state == "resume" else None
+                    if parked is not None and (own is None or parked > own):
+                        state = "parked"  # a later checkpoint than the sweep folder's, from an earlier session
+            args = [] if state in ("done", "busy", "kept") else rp.train_args(
+                run, run.dir(self.sweep), "resume" if state == "parked" else state, self.opts)
             out.append((run, state, args))
         return out
 
@@ -275,6 +284,29 @@ class Sweep:
         kp.restore_run(run.dir(self.keep), run.dir(self.sweep))
         for c in run_commits(self.keep).get(run.key, []):
             note_start(self.sweep, run, c)
+
+    def park(self, run: rp.Run) -> None:
+        """Park the unfinished run's newest checkpoint in ``keep`` (with the commits it was trained at),
+        so that a later session on a fresh machine resumes it from there (``keep.park_run``)."""
+        if self.keep is None:
+            return
+        try:
+            step = kp.park_run(run.dir(self.sweep), run.dir(self.keep))
+        except (OSError, ValueError, KeyError, rundir.RunDirError) as e:  # the disk, or a checkpoint replaced
+            self.say(f"{run.key}: could not park it in {self.keep}: {e}")  # while it was read; tried again later
+            return
+        if step is not None:
+            for c in run_commits(self.sweep).get(run.key, []):
+                note_start(self.keep, run, c)
+            self.say(f"parked {run.key} at step {step} in {self.keep}")
+
+    def unpark(self, run: rp.Run) -> int:
+        """Put the run parked in ``keep`` into the sweep folder (the commits it was trained at too)."""
+        assert self.keep is not None
+        step = kp.unpark_run(run.dir(self.keep), run.dir(self.sweep))
+        for c in run_commits(self.keep).get(run.key, []):
+            note_start(self.sweep, run, c)
+        return step
 
     def request_stop(self, *_):
         self._stop.set()
@@ -315,6 +347,7 @@ class Sweep:
                 old[s] = signal.signal(s, self.request_stop)
         total = len(todo)
         started = 0
+        next_park = time.monotonic() + self.park_every_s
         try:
             while (todo or running) and not self._stop.is_set():
                 while todo and len(running) < self.jobs and not self._stop.is_set():
@@ -324,16 +357,20 @@ class Sweep:
                         res.failed.append((run, "a train of an earlier sweep is still running it"))
                         continue
                     try:
+                        how = "new"
                         if state == "restart":  # died before its first checkpoint: nothing in it to keep
                             shutil.rmtree(run.dir(self.sweep))
                         run.dir(self.sweep).parent.mkdir(parents=True, exist_ok=True)
+                        if state == "parked":
+                            how = f"resume from step {self.unpark(run)}, parked by an earlier session"
+                        elif state == "resume":
+                            how = "resume"
                     except OSError:
                         os.close(fd)
                         raise
                     note_start(self.sweep, run, commit)
                     started += 1
-                    self.say(f"{started}/{total} start {run.key} ({'resume' if state == 'resume' else 'new'}, "
-                             f"{run.steps} steps)")
+                    self.say(f"{started}/{total} start {run.key} ({how}, {run.steps} steps)")
                     running.append(_Child(run, args, self.log_path(run), fd))
                 for child in list(running):
                     rc = child.poll()
@@ -353,6 +390,11 @@ class Sweep:
                         why = f"exit {rc}: {child.tail()}"
                         res.failed.append((child.run, why))
                         self.say(f"FAILED {child.run.key} ({why}); log {self.log_path(child.run)}")
+                        self.park(child.run)
+                if running and time.monotonic() >= next_park:
+                    for child in running:
+                        self.park(child.run)
+                    next_park = time.monotonic() + self.park_every_s
                 if running or todo:
                     self._stop.wait(self.poll_s)
         finally:
@@ -362,6 +404,8 @@ class Sweep:
                 child.terminate()
             for child in running:
                 child.stop(self.stop_timeout_s)
+            for child in running:
+                self.park(child.run)
             for s, h in old.items():
                 signal.signal(s, h)
         if self._stop.is_set() and (running or todo):

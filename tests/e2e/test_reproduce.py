@@ -1,7 +1,7 @@
 """`softstewart reproduce` end to end on a tiny budget: real `train` subprocesses on the sim, the results
 page and figures it writes (into a scratch results folder), a second call that skips the finished runs,
 the kept copies a sweep in a fresh folder reuses, and a stopped sweep that records what finished and keeps
-its runs' checkpoints."""
+its runs' checkpoints, parked for a later session on a fresh machine."""
 
 from __future__ import annotations
 
@@ -129,12 +129,20 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     r = run_cli(*changed, "--dry-run", timeout=60, env=env)
     assert r.returncode == 2 and "started with other settings" in r.stderr
 
-    r = run_cli(*args, timeout=240, env=env)  # the same command continues the run from its checkpoint
+    # the stopped run's checkpoint is parked beside the kept runs: a later session on a fresh machine
+    # (a fresh sweep folder, the committed keep) goes on from it instead of from step 0
+    parked = results / "runs" / "reproduce" / "recommended" / "center-sac" / "s0"
+    assert latest_checkpoint(parked).name == ck.name and not (parked / "summary.json").exists()
+    assert f"parked recommended/center-sac/s0 at step {step}" in proc.output()
+    fresh = [a if a != str(sweep) else str(tmp_path / "fresh") for a in args]
+    r = run_cli(*fresh, timeout=240, env=env)  # the same command continues the run from its checkpoint
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "(resume, 200 steps)" in r.stderr
+    assert f"(resume from step {step}, parked by an earlier session, 200 steps)" in r.stderr
+    run = tmp_path / "fresh" / "recommended" / "center-sac" / "s0"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["resumed_from"] == step and summary["steps"] == 200
     assert [rec["step"] for rec in read_jsonl(run / "metrics.jsonl")] == list(range(200))
+    assert (parked / "summary.json").is_file() and not (parked / "checkpoints").exists()  # kept now, not parked
     rec = json.loads((results / "records" / "reproduce.json").read_text())
     assert [r["cell"] for r in rec["runs"]] == ["center-mppi", "center-sac"]
     assert not any("not finished" in n for n in rec["notes"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from services.runs import keep as kp
 from services.runs import reproduce as rp
 from services.runs import sweep as sw
 from shared import rundir
-from shared.config import load_config, replace
+from shared.config import load_config, replace, to_toml
 from tests.unit.test_reproduce import _write_run
 
 
@@ -117,7 +118,6 @@ def test_a_later_sweep_restores_kept_runs_of_its_length_and_trains_the_rest(tmp_
 
 
 def test_git_does_not_ignore_the_kept_runs():
-    import shutil
     import subprocess
     from pathlib import Path
 
@@ -132,3 +132,62 @@ def test_git_does_not_ignore_the_kept_runs():
     if r.returncode == 128:
         pytest.skip(f"not a git checkout: {r.stderr.strip()}")
     assert r.returncode == 1 and r.stdout == "", f"ignored: {r.stdout}"
+
+
+def _unfinished_run(path, steps, at, cfg=None):
+    """A run directory of ``steps`` steps killed after step ``at + 4``, its checkpoint at ``at``."""
+    cfg = replace(cfg or load_config("center"), **{"learner.algo": "mppi", "task.train_steps": steps})
+    path.mkdir(parents=True)
+    (path / rundir.CONFIG).write_text(to_toml(cfg))
+    rows = [f'{{"step":{k},"reward":-1.0,"puck_xy_m":[0.0,0.0],"setpoint_xy_m":[0.0,0.0]}}\n' for k in range(at + 5)]
+    size = len("".join(rows[:at]).encode())
+    (path / rundir.METRICS).write_text("".join(rows))
+    rundir.save_checkpoint(path, at, lambda p: p.write_bytes(b"agent-%d" % at), {"metrics_bytes": size},
+                           {"rng": at})
+    return path, size
+
+
+def test_an_unfinished_run_is_parked_and_a_fresh_machine_resumes_it_from_there(tmp_path):
+    run = rp.plan_runs(["recommended"], ["center-mppi"], [0], steps=50)[0]
+    first, keep, fresh = tmp_path / "first", tmp_path / "keep", tmp_path / "fresh"
+    src, size = _unfinished_run(run.dir(first), 50, 20)
+    sw.note_start(first, run, "abc123")
+    s1 = sw.Sweep(first, [run], rp.Options(), stream=None, keep=keep)
+    sw.check_settings(keep, rp.Options().settings(), flag="--keep")
+    s1.park(run)
+    dest = run.dir(keep)
+    assert kp.parked_step(dest, 50) == 20 and kp.parked_step(dest, 60) is None  # another length: not this run's
+    assert gzip.decompress((dest / rundir.METRICS_GZ).read_bytes()) == (src / rundir.METRICS).read_bytes()[:size]
+    assert kp.park_run(src, dest) is None  # that step is parked already
+    assert kp.kept_summary(dest) is None  # parked is not finished
+
+    s2 = sw.Sweep(fresh, [run], rp.Options(), stream=None, keep=keep)
+    [(_, state, args)] = s2.plan()
+    assert state == "parked" and args[args.index("--resume") + 1] == str(run.dir(fresh))
+    assert s2.unpark(run) == 20
+    got = run.dir(fresh)
+    assert (got / rundir.METRICS).read_bytes() == (src / rundir.METRICS).read_bytes()[:size]  # the log to the step
+    ck = rundir.latest_checkpoint(got)
+    assert ck.name == "ckpt-000000020" and (ck / rundir.AGENT_FILE).read_bytes() == b"agent-20"
+    assert rundir.open_checkpoint(ck).state() == {"rng": 20}
+    assert sw.run_commits(fresh) == {run.key: ["abc123"]}  # which code trained it so far
+    assert sw.inspect(run, fresh) == "resume" and s2.plan()[0][1] == "resume"  # the sweep's own copy now
+
+    # the sweep folder got further than what is parked: its own checkpoint wins
+    rundir.save_checkpoint(got, 30, lambda p: p.write_bytes(b"agent-30"), {"metrics_bytes": size})
+    assert s2.plan()[0][1] == "resume"
+    # once the run is finished, its kept copy replaces the parked one
+    shutil.rmtree(got)
+    _finished_run(got, 50)
+    s2.keep_run(run)
+    assert kp.parked_step(dest) is None and kp.usable(kp.kept_summary(dest), 50)
+    assert not (dest / rundir.CHECKPOINTS).exists()
+
+
+def test_a_run_without_a_checkpoint_is_not_parked(tmp_path):
+    run = rp.plan_runs(["recommended"], ["center-mppi"], [0], steps=50)[0]
+    d = run.dir(tmp_path / "sweep")
+    d.mkdir(parents=True)
+    (d / rundir.CONFIG).write_text("")
+    sw.Sweep(tmp_path / "sweep", [run], rp.Options(), stream=None, keep=tmp_path / "keep").park(run)
+    assert not run.dir(tmp_path / "keep").exists()
