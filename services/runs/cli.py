@@ -303,13 +303,15 @@ def register(app: typer.Typer) -> None:
             outcome = sweep.run()
         except (rp.ReproduceError, ConfigError) as e:
             _fail(str(e))
-        if outcome.done:  # a stopped sweep too: what finished is recorded, the rest noted as not finished
+        # the page holds every finished run of these folders, not only the ones this command asked for
+        cover = sw.covering([out, keep_dir], runs, steps=steps, steps_scale=steps_scale)
+        page = [r for r in cover if r in outcome.done or (r not in runs and sweep.finished(r))]
+        if page:  # a stopped sweep too: what finished is recorded, the rest noted as not finished
             argv = sys.argv[sys.argv.index("reproduce") + 1:] if "reproduce" in sys.argv else []
-            unfinished = len(runs) - len(outcome.done) - len(outcome.failed) if outcome.interrupted else 0
             path = sw.write_results(
-                out, [r for r in runs if r in outcome.done], configs, record_id=record,
-                commands=results.reproducible("softstewart reproduce", argv, drop=("--out", "--keep")),
-                machine_text=machine_text, headline=headline, failed=outcome.failed, unfinished=unfinished,
+                out, page, list(dict.fromkeys(r.config for r in cover)), record_id=record,
+                commands=sw.cover_command(cover, argv), machine_text=machine_text, headline=headline,
+                failed=outcome.failed, unfinished=len(cover) - len(page) - len(outcome.failed),
             )
             typer.echo(f"recorded {path}; the results page is regenerated")
         if outcome.interrupted:

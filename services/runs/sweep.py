@@ -20,10 +20,15 @@ finished in the sweep folder but kept with the plan's length is restored into
 it (``kept`` in ``--dry-run``) and not trained again, so a sweep that spans
 sessions on fresh machines goes on from what was committed. ``KEEP/sweep.json``
 holds the settings its runs were trained with, which a sweep keeping into it
-must share, and the commits each was trained at.
+must share, and the commits each was trained at. A run not finished yet is
+parked there (its newest checkpoint, every ``PARK_EVERY_S``, when it fails and
+when the sweep stops); a later sweep with an older checkpoint or none puts it
+back and resumes it (``parked`` in ``--dry-run``).
 
 When the runs are done, or when the sweep was stopped with some done (trained
-now or kept), the results page gets one record (``bench/results.py``: the
+now or kept), the results page gets one record covering every finished run of
+the sweep and keep folders (``covering``: earlier commands' cells too, under
+the one command that makes them all) (``bench/results.py``: the
 command, the commit, the machine, the tables of ``reproduce.tables``, every
 run's figures; a stopped sweep's says how many runs are not finished) and the
 figures of ``services/runs/figures.py`` as PNG files under ``figures/<record>/``.
@@ -33,6 +38,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -308,6 +314,18 @@ class Sweep:
             note_start(self.sweep, run, c)
         return step
 
+    def finished(self, run: rp.Run) -> bool:
+        """Whether ``run`` (of the page, not of this sweep's plan) is finished here, or kept and now restored."""
+        try:
+            if inspect(run, self.sweep) == "done":
+                return True
+        except rp.ReproduceError:  # a longer run of another sweep in the folder: not this page's
+            return False
+        if self.keep is not None and kp.usable(kp.kept_summary(run.dir(self.keep)), run.steps):
+            self.restore(run)
+            return True
+        return False
+
     def request_stop(self, *_):
         self._stop.set()
 
@@ -414,6 +432,64 @@ class Sweep:
         return res
 
 
+# -- what the page covers ----------------------------------------------------------------------------
+def _length(run_dir: Path) -> int | None:
+    """The training length of the run (finished, unfinished, kept or parked) at ``run_dir``."""
+    try:
+        steps = json.loads((run_dir / rundir.SUMMARY).read_text()).get("steps")
+        if isinstance(steps, int):
+            return steps
+    except (OSError, json.JSONDecodeError, AttributeError):
+        pass
+    return kp.train_steps(run_dir)
+
+
+def covering(folders: list[Path | None], runs: list[rp.Run], *, steps: int | None = None,
+             steps_scale: float = 1.0) -> list[rp.Run]:
+    """The runs of one command that covers ``runs`` and every run of the same lengths found in
+    ``folders`` (the sweep folder, its keep): the union of their configurations, cells and seeds.
+
+    The results page is this whole plan, not only what one command asked: a sweep run one cell at a
+    time into the same folders then still writes a page with every cell, and the page's command is
+    the one that makes all of it.
+    """
+    configs = {r.config for r in runs}
+    cells = {r.cell.name for r in runs}
+    seeds = {r.seed for r in runs}
+    for base in folders:
+        if base is None or not Path(base).is_dir():
+            continue
+        for cdir in sorted(p for p in Path(base).iterdir() if p.name in rp.CONFIGS and p.is_dir()):
+            for celldir in sorted(p for p in cdir.iterdir() if p.name in rp.CELLS and p.is_dir()):
+                for sdir in celldir.iterdir():
+                    m = re.fullmatch(r"s(\d+)", sdir.name)
+                    if not m or not sdir.is_dir():
+                        continue
+                    want = rp.plan_runs([cdir.name], [celldir.name], [int(m[1])], steps=steps,
+                                        steps_scale=steps_scale)[0].steps
+                    if _length(sdir) == want:
+                        configs.add(cdir.name)
+                        cells.add(celldir.name)
+                        seeds.add(int(m[1]))
+    return rp.plan_runs([c for c in rp.CONFIGS if c in configs], [n for n in rp.CELLS if n in cells],
+                        sorted(seeds), steps=steps, steps_scale=steps_scale)
+
+
+def cover_command(cover: list[rp.Run], argv: list[str]) -> list[str]:
+    """The command lines that make the page of ``cover`` (``argv``: the command that ran)."""
+    from bench import results
+
+    cells = list(dict.fromkeys(r.cell.name for r in cover))
+    configs = list(dict.fromkeys(r.config for r in cover))
+    seeds = sorted({r.seed for r in cover})
+    cell_arg = "all" if cells == list(rp.CELLS) else ",".join(cells)
+    seed_arg = f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1)) \
+        else ",".join(map(str, seeds))
+    prefix = f"softstewart reproduce --cells {cell_arg}" + (
+        "" if configs == ["recommended"] else f" --configs {','.join(configs)}") + f" --seeds {seed_arg}"
+    return results.reproducible(prefix, argv, drop=("--out", "--keep", "--cells", "--configs", "--seeds"))
+
+
 # -- results -----------------------------------------------------------------------------------------
 def summaries(sweep: Path, runs: list[rp.Run]) -> dict[tuple[str, str], list[dict]]:
     out: dict[tuple[str, str], list[dict]] = {}
@@ -457,7 +533,7 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
                   unfinished: int = 0) -> Path:
     """The sweep's record and figures in the results folder; returns the record's path.
 
-    ``unfinished``: the runs of a stopped sweep that are not done yet (the record says so).
+    ``unfinished``: the runs of the page's command that are not done yet (the record says so).
     """
     from bench import results
     from services.runs import figures
@@ -483,8 +559,8 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
     for run, why in failed or []:
         notes.append(f"`{run.key}` failed ({why}); not in the tables.")
     if unfinished:
-        notes.append(f"The sweep was stopped with {unfinished} run(s) not finished; the tables hold the "
-                     f"{len(runs)} that were. The same command continues it.")
+        notes.append(f"{unfinished} run(s) of the command below are not finished yet; the tables hold the "
+                     f"{len(runs)} that are. The same command continues them.")
     trained: dict[str, int] = {}
     commits = run_commits(sweep)
     for run in runs:

@@ -114,7 +114,7 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     assert (first / "summary.json").is_file()
     rec = json.loads((results / "records" / "reproduce.json").read_text())
     assert [r["cell"] for r in rec["runs"]] == ["center-mppi"]
-    assert any("stopped with 1 run(s) not finished" in n for n in rec["notes"]), rec["notes"]
+    assert any("1 run(s) of the command below are not finished yet" in n for n in rec["notes"]), rec["notes"]
     assert (results / "runs" / "reproduce" / "recommended" / "center-mppi" / "s0" / "metrics.jsonl.gz").is_file()
     ck = latest_checkpoint(run)
     assert ck is not None, proc.output()[-3000:]

@@ -191,3 +191,26 @@ def test_a_run_without_a_checkpoint_is_not_parked(tmp_path):
     (d / rundir.CONFIG).write_text("")
     sw.Sweep(tmp_path / "sweep", [run], rp.Options(), stream=None, keep=tmp_path / "keep").park(run)
     assert not run.dir(tmp_path / "keep").exists()
+
+
+def test_the_page_covers_every_finished_run_of_its_folders_not_only_the_asked_cells(tmp_path):
+    sweep, keep = tmp_path / "sweep", tmp_path / "keep"
+    asked = rp.plan_runs(["recommended"], ["arbitrary-mppi"], [0], steps=50)
+    earlier = rp.plan_runs(["recommended"], ["center-mppi", "center-sac"], [0, 1, 2], steps=50)
+    for run in earlier[:3]:  # center-mppi, three seeds: finished in the sweep folder
+        _finished_run(run.dir(sweep), 50, seed=run.seed)
+    kp.keep_run(_finished_run(tmp_path / "k", 50), earlier[3].dir(keep))  # center-sac s0: kept only
+    _unfinished_run(earlier[4].dir(keep), 50, 20)  # center-sac s1: parked
+    _finished_run(rp.plan_runs(["recommended"], ["center-maxdiff"], [7], steps=60)[0].dir(sweep), 60)  # other length
+    cover = sw.covering([sweep, keep], asked, steps=50)
+    assert [r.key for r in cover] == [f"recommended/{c}/s{s}" for c in ("center-mppi", "center-sac", "arbitrary-mppi")
+                                      for s in (0, 1, 2)]
+    s = sw.Sweep(sweep, asked, rp.Options(), stream=None, keep=keep)
+    sw.check_settings(keep, rp.Options().settings(), flag="--keep")
+    assert [r.key for r in cover if s.finished(r)] == [r.key for r in earlier[:4]]  # the kept one restored
+    assert sw.inspect(earlier[3], sweep) == "done" and not s.finished(earlier[4])
+    assert sw.cover_command(cover, ["--cells", "arbitrary-mppi", "--seeds", "0", "--jobs", "2", "--out", "x"]) == [
+        "softstewart reproduce --cells center-mppi,center-sac,arbitrary-mppi --seeds 0-2 --jobs 2"]
+    every = rp.plan_runs(["paper", "recommended"], list(rp.CELLS), [0, 2], steps=50)
+    assert sw.cover_command(every, ["--steps", "50"]) == [
+        "softstewart reproduce --cells all --configs paper,recommended --seeds 0,2 --steps 50"]
