@@ -90,8 +90,9 @@ def planner(
     for prec, c in out["plans"].items():
         typer.echo(
             f"{algo} K={samples} H={horizon} {prec}: {c['gflop_per_plan']} GFLOP/plan, median {c['plan_ms']['median']} ms, "
-            f"p99 {c['plan_ms']['p99']} ms, {c['gflops_per_s']} GFLOP/s = {c.get('fraction_of_roofline', 0):.0%} of "
-            f"this machine's {prec} GEMM ({roof.get(prec + '_gflops_per_s')} GFLOP/s)"
+            f"p99 {c['plan_ms']['p99']} ms, {c['gflops_per_s']} GFLOP/s; {c.get('fraction_of_roofline', 0):.0%} of "
+            f"this machine's {prec} GEMM ({_roof(c, roof, prec)} GFLOP/s), the median of "
+            f"{c.get('paired', {}).get('rounds', 1)} rounds each timed right after its GEMM"
         )
     p = out["precision"]
     typer.echo(f"compute.precision = {p['requested']}: plans in {p['precision']} ({p['reason']}; load {out['load_avg_1m_before']})")
@@ -108,11 +109,16 @@ def planner(
         )
 
 
+def _roof(plan: dict, roof: dict, prec: str) -> float | None:
+    """The GEMM rate a plan's fraction was taken of: the median of its paired rounds' rooflines."""
+    return plan.get("paired", {}).get("roofline_gflops_per_s_median", roof.get(prec + "_gflops_per_s"))
+
+
 def _record(name: str, commands: list[str], out: dict, machine_text: str) -> None:
     roof = out.get("roofline", {})
     rows = [{"device": f"cpu, {prec}", "median_ms": m["plan_ms"]["median"], "p99_ms": m["plan_ms"]["p99"],
              "gflops": m["gflops_per_s"], "gflop_per_plan": m["gflop_per_plan"],
-             "roofline": roof.get(prec + "_gflops_per_s"), "fraction": m.get("fraction_of_roofline")}
+             "roofline": _roof(m, roof, prec), "fraction": m.get("fraction_of_roofline")}
             for prec, m in out.get("plans", {}).items()]
     if "cuda" in out:
         m = out["cuda"]

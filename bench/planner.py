@@ -3,13 +3,15 @@ and the largest sample count that holds the control period.
 
 Used by ``softstewart bench planner`` and ``bench/bench_planner.py``; prints
 JSON. FLOPs are counted as 2·m·n·k per GEMM over every layer of both nets
-(dynamics and value) and every step of the rollout (``plan_flops``);
+(dynamics and value) and every step the rollout runs (``plan_flops``: MPPI
+wants no predicted states, so the last step's dynamics is not run nor counted);
 MaxDiff's 4×4 covariances and the softmax are not counted.
 
 The roofline is measured in the same run: the rollout's dominant GEMM (a chunk of
 rows through an h×h hidden layer) on as many threads as the planner uses, in fp32
 (MKL ``addmm``) and bf16 (oneDNN), the best of several repeats; the planner's
-fraction is its GFLOP/s (median plan) over the roofline of the same precision.
+fraction is its GFLOP/s over the roofline of the same precision, the median over
+rounds that each time a few plans right after a roofline (``paired_fraction``).
 
 "With training running" and "holds the period": see ``services/learner/budget.py``
 (the search the learner service also runs for ``learner.samples = 0``). The
@@ -43,14 +45,14 @@ def plan_flops(samples: int, horizon: int, hidden: tuple[int, ...], with_states:
     dims = (PRED_DIMS + ACT_DIM, *hidden)
     per_net = sum(2 * a * b for a, b in zip(dims[:-1], dims[1:], strict=True))
     value = per_net + 2 * dims[-1]  # one value evaluation: hidden stack + output
-    dyn_out = 2 * dims[-1] * PRED_DIMS
+    dynamics = per_net + 2 * dims[-1] * PRED_DIMS  # one dynamics step: hidden stack + Δs
     dyn_steps = horizon if with_states else horizon - 1  # MPPI skips the last, unused dynamics step
-    return samples * (horizon * (per_net + value) + dyn_steps * dyn_out)
+    return samples * (horizon * value + dyn_steps * dynamics)
 
 
 FLOP_FORMULA = (
-    "K*(H*(2*(2*(9*h1 + h1*h2)) + 2*h2) + H'*2*h2*7), both nets (dynamics, value), "
-    "H' = H (MaxDiff) or H-1 (MPPI), 2*m*n*k per GEMM"
+    "K*(H*(2*(9*h1 + h1*h2) + 2*h2) + H'*(2*(9*h1 + h1*h2) + 2*h2*7)), value net H times, dynamics net "
+    "H' = H (MaxDiff) or H-1 (MPPI) times, 2*m*n*k per GEMM"
 )
 
 
@@ -132,15 +134,15 @@ def cpu_info() -> dict[str, Any]:
     return {"model": model, "flags": {f: f in flags for f in CPU_FLAGS}, "cores": os.cpu_count()}
 
 
-def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: int = 20) -> dict[str, Any]:
+def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: int = 20,
+                  kinds: tuple[str, ...] = ("fp32", "bf16")) -> dict[str, Any]:
     """GFLOP/s of ``threads`` concurrent [rows, h] @ [h, h] GEMMs, fp32 (addmm) and bf16 (oneDNN).
 
     Each thread single-threaded on its own operands, as the planner's workers run (or one
     thread with torch's intra-op threads when the planner has one worker); best of ``reps``.
     """
     out: dict[str, Any] = {"shape": [rows, hidden, hidden], "threads": threads}
-    kinds = ["fp32"] + (["bf16"] if bf16_available() else [])
-    for kind in kinds:
+    for kind in [k for k in kinds if k == "fp32" or (k == "bf16" and bf16_available())]:
         def make(kind: str = kind):
             a = torch.randn(rows, hidden)
             w = torch.randn(hidden, hidden) / hidden**0.5
@@ -177,15 +179,43 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
     return out
 
 
+def paired_fraction(agent, obs: np.ndarray, flops: int, rows: int, hidden: int, threads: int, precision: str,
+                    rounds: int = 7, plans: int = 5) -> dict[str, Any]:
+    """The plan's fraction of the roofline, each round's plans timed right after that round's roofline.
+
+    A shared host's speed drifts over seconds (other tenants), and a roofline measured once before
+    or after the plans moved the fraction by ±5 %; the median of per-round ratios cancels the drift.
+    """
+    fractions, roofs = [], []
+    for _ in range(rounds):
+        roof = gemm_roofline(rows, hidden, threads, reps=3, kinds=(precision,))[f"{precision}_gflops_per_s"]
+        ms = []
+        for _ in range(plans):
+            t0 = time.perf_counter()
+            agent.act(obs)
+            ms.append(time.perf_counter() - t0)
+        fractions.append(flops / float(np.median(ms)) / 1e9 / roof)
+        roofs.append(roof)
+    return {"fraction": round(float(np.median(fractions)), 3), "rounds": rounds, "plans_per_round": plans,
+            "per_round": [round(f, 3) for f in fractions], "roofline_gflops_per_s_median": round(
+                float(np.median(roofs)), 1)}
+
+
 def plan_stats(lcfg: LearnerConfig, ccfg: ComputeConfig, iters: int, breakdown: bool = True) -> dict[str, Any]:
-    """Plan-time statistics and GFLOP/s of one configuration (no training), with a time breakdown."""
+    """Plan-time statistics and GFLOP/s of one configuration (no training), with a time breakdown, and
+    its fraction of the machine's GEMM roofline in the same precision (``paired_fraction``)."""
     agent, obs = budget.synthetic_agent(lcfg, ccfg)
     try:
         out = budget.measure(lcfg, ccfg, iters=iters, agent_obs=(agent, obs))
         flops = plan_flops(lcfg.samples, lcfg.horizon, tuple(lcfg.model_hidden), lcfg.algo == "maxdiff")
         out["gflops_per_s"] = round(flops / (out["plan_ms"]["median"] * 1e-3) / 1e9, 2)
         out["gflop_per_plan"] = round(flops / 1e9, 3)
-        out["rows_per_chunk"] = agent.engine.rows_for(lcfg.samples)
+        out["rows_per_chunk"] = rows = agent.engine.rows_for(lcfg.samples)
+        workers = min(ccfg.plan_workers, -(-lcfg.samples // max(1, rows)))
+        out["roofline_threads"] = threads = workers if workers > 1 else torch.get_num_threads()
+        out["paired"] = paired_fraction(agent, obs, flops, rows, max(lcfg.model_hidden), threads,
+                                        ccfg.precision)
+        out["fraction_of_roofline"] = out["paired"]["fraction"]
         if breakdown:
             out["breakdown_ms"] = _breakdown(agent, obs, iters=max(5, iters // 3))
         return out
@@ -259,14 +289,8 @@ def run(
     out["plans"] = {}
     for prec in precisions:
         out["plans"][prec] = plan_stats(lcfg, replace_learner(ccfg, precision=prec), iters)
-    rows = out["plans"]["fp32"]["rows_per_chunk"]
-    workers = min(ccfg.plan_workers, -(-samples // max(1, rows)))
-    n_threads = workers if workers > 1 else torch.get_num_threads()
-    out["roofline"] = roof = gemm_roofline(rows, max(lcfg.model_hidden), n_threads)
-    for prec, st in out["plans"].items():
-        peak = roof.get(f"{prec}_gflops_per_s")
-        if peak:
-            st["fraction_of_roofline"] = round(st["gflops_per_s"] / peak, 3)
+    fp32 = out["plans"]["fp32"]
+    out["roofline"] = gemm_roofline(fp32["rows_per_chunk"], max(lcfg.model_hidden), fp32["roofline_threads"])
     out["torch_threads"] = torch.get_num_threads()
     pick = replace_learner(ccfg, precision=chosen.precision)
     if profile:

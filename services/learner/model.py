@@ -189,6 +189,11 @@ class PlanNet:
         # Kept as [n_out, h] and used transposed: thin GEMMs are ~2.5× faster that way.
         t["wd_out"] = (dyn[-1].weight * model.d_std[:, None]).contiguous()
         t["bd_out"] = (dyn[-1].bias * model.d_std + model.d_mean).contiguous()
+        # the fp32 rollout computes Δsᵀ = W·hᵀ, [8, rows]: MKL's kernels run that GEMM (its long side
+        # the rows) about twice as fast as h·Wᵀ's 7 columns, and 8 rows (one zero) fill their registers
+        pad = -(-PRED_DIMS // 8) * 8 - PRED_DIMS
+        t["wd_out_t"] = torch.cat([t["wd_out"], t["wd_out"].new_zeros(pad, t["wd_out"].shape[1])]).contiguous()
+        t["bd_out_t"] = torch.cat([t["bd_out"], t["bd_out"].new_zeros(pad)])[:, None].contiguous()
         t["wv_out"] = (val[-1].weight[0] * model.r_std).contiguous()
         t["bv_out"] = (val[-1].bias[0] * model.r_std).reshape(())
         n = len(dyn) - 1
@@ -251,16 +256,6 @@ class PlanNet:
     @property
     def hidden(self) -> tuple[int, ...]:
         return tuple(self.t[f"bd{i}"].shape[0] for i in range(self.n_hidden_layers))
-
-    def flops_per_row_step(self, with_dynamics: bool = True) -> int:
-        """2·(multiply-adds) of one sample through one step of both nets (the bench's FLOP count)."""
-        n_in = PRED_DIMS + ACT_DIM
-        dims = (n_in, *self.hidden)
-        per_net = sum(2 * a * b for a, b in zip(dims[:-1], dims[1:], strict=True))
-        f = 2 * per_net + 2 * dims[-1]  # both hidden stacks + the value output
-        if with_dynamics:
-            f += 2 * dims[-1] * PRED_DIMS
-        return f
 
 
 @functools.cache
@@ -358,7 +353,7 @@ class RolloutEngine:
             for name in ("d", "v"):
                 for i, h in enumerate(hidden):
                     b[f"{name}{i}"] = torch.empty(rows, h, device=dev)
-            b["d"] = torch.empty(rows, PRED_DIMS, device=dev)
+            b["dT"] = torch.empty(-(-PRED_DIMS // 8) * 8, rows, device=dev)
             b["q"] = torch.empty(rows, device=dev)
             self._bufs[worker] = b
         return b
@@ -411,35 +406,38 @@ class RolloutEngine:
 
     @staticmethod
     def _start_rows(buf, x0, n):
-        """Views of a worker's buffers for n rows: x = [s | u], s set to the start state, Δs, Q."""
+        """Views of a worker's buffers for n rows: x = [s | u], s set to the start state, and Q."""
         x = buf["x"][:n]
         s = x[:, :PRED_DIMS]
         s.copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
-        return x, s, buf["d"][:n], buf["q"][:n]
+        return x, s, buf["q"][:n]
 
     @staticmethod
     def _rollout_rows(net, buf, x0, u_t, c0, c1, score, states, dims) -> None:
         t = net.t
         n = c1 - c0
         horizon = u_t.shape[0]
-        x, s, d, q = RolloutEngine._start_rows(buf, x0, n)
+        x, s, q = RolloutEngine._start_rows(buf, x0, n)
         sc = score[c0:c1]
         n_layers = net.n_hidden_layers
-        w_dout_t = t["wd_out"].t()
+        d_t = buf["dT"][:, :n]  # Δsᵀ, padded to 8 rows (see ``PlanNet.base``)
+        b_dout = t["bd_out_t"].expand(-1, n)
         for step in range(horizon):
             x[:, PRED_DIMS:].copy_(u_t[step, c0:c1])
-            hd = hv = x
+            # one net's layers after the other, each ReLU right after its GEMM: a layer reads the
+            # activations the one before it has just written, while they are still in cache
+            hv = x
             for i in range(n_layers):
-                od, ov = buf[f"d{i}"][:n], buf[f"v{i}"][:n]
-                torch.addmm(t[f"bd{i}"], hd, t[f"wd{i}"], out=od)
-                torch.addmm(t[f"bv{i}"], hv, t[f"wv{i}"], out=ov)
-                hd, hv = od.relu_(), ov.relu_()
+                hv = torch.addmm(t[f"bv{i}"], hv, t[f"wv{i}"], out=buf[f"v{i}"][:n]).relu_()
             torch.mv(hv, t["wv_out"], out=q)
             sc.add_(q)
             if step == horizon - 1 and states is None:
                 break
-            torch.addmm(t["bd_out"], hd, w_dout_t, out=d)
-            s.add_(d)
+            hd = x
+            for i in range(n_layers):
+                hd = torch.addmm(t[f"bd{i}"], hd, t[f"wd{i}"], out=buf[f"d{i}"][:n]).relu_()
+            torch.addmm(b_dout, t["wd_out_t"], hd.t(), out=d_t)
+            s.add_(d_t[:PRED_DIMS].t())
             if states is not None:
                 states[step, c0:c1] = s.index_select(1, dims)
         sc.add_(t["bv_out"] * horizon)
@@ -463,9 +461,8 @@ class RolloutEngine:
         for step in range(horizon):
             x[:, :PRED_DIMS].copy_(s)
             x[:, PRED_DIMS:].copy_(u_t[step, c0:c1])
-            hd = hv = x
+            hv = x
             for i in range(n_layers):
-                hd = lin(hd, t[f"wd{i}"], t[f"bd{i}"], "relu", [], "")
                 hv = lin(hv, t[f"wv{i}"], t[f"bv{i}"], "relu", [], "")
             if step == 0:
                 q0 = torch.mv(hv.float(), t["wv_out32"])
@@ -476,6 +473,9 @@ class RolloutEngine:
                 sc.add_(lin(hv, t["wv_out"], shift, "none", [], "")[:, 0])
             if step == horizon - 1 and states is None:
                 break
+            hd = x
+            for i in range(n_layers):
+                hd = lin(hd, t[f"wd{i}"], t[f"bd{i}"], "relu", [], "")
             s.add_(lin(hd, t["wd_out"], t["bd_out"], "none", [], ""))
             if states is not None:
                 states[step, c0:c1] = s.index_select(1, dims)

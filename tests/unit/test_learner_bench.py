@@ -9,10 +9,12 @@ from services.cli import app
 
 
 def test_flop_count_of_the_papers_size():
-    # per step and sample: 2·(2·(9·200 + 200·200)) both nets + 2·200 value out; 2·200·7 dynamics out
-    per_step = 2 * 2 * (9 * 200 + 200 * 200) + 2 * 200
-    assert plan_flops(4096, 20, (200, 200), with_states=True) == 4096 * 20 * (per_step + 2 * 200 * 7)
-    assert plan_flops(4096, 20, (200, 200), with_states=False) == 4096 * (20 * per_step + 19 * 2 * 200 * 7)
+    # per step and sample: 2·(9·200 + 200·200) per net; the value net's output 2·200, the dynamics' 2·200·7
+    net = 2 * (9 * 200 + 200 * 200)
+    value, dynamics = net + 2 * 200, net + 2 * 200 * 7
+    assert plan_flops(4096, 20, (200, 200), with_states=True) == 4096 * 20 * (value + dynamics)
+    # MPPI wants no states: the last step's dynamics (hidden layers and output) is not run
+    assert plan_flops(4096, 20, (200, 200), with_states=False) == 4096 * (20 * value + 19 * dynamics)
     assert 13e9 < plan_flops(4096, 20, (200, 200), True) < 15e9  # ≈ 2 × the dynamics net's 7.2 GFLOP
 
 

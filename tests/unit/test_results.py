@@ -106,7 +106,10 @@ def test_bench_planner_records_its_figures(tmp_path, monkeypatch):
     rec = json.loads((tmp_path / "records" / "plan-smoke.json").read_text())
     fp32 = rec["tables"][0]["rows"][0]
     assert fp32["device"] == "cpu, fp32" and fp32["median_ms"] == out["plans"]["fp32"]["plan_ms"]["median"]
-    assert fp32["roofline"] == out["roofline"]["fp32_gflops_per_s"]
+    # the fraction is of the GEMM rate measured beside the plans, round by round
+    paired = out["plans"]["fp32"]["paired"]
+    assert fp32["roofline"] == paired["roofline_gflops_per_s_median"] and len(paired["per_round"]) == paired["rounds"]
+    assert fp32["fraction"] == paired["fraction"] == sorted(paired["per_round"])[paired["rounds"] // 2]
     assert "--samples 32" in rec["commands"][-1] and "--record" not in rec["commands"][-1]
     assert "plan-smoke" in (tmp_path / "results.md").read_text()
     bad = CliRunner().invoke(app, ["bench", "planner", "--record", "Not An Id"])
