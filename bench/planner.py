@@ -21,7 +21,6 @@ machine may be shared: every result carries the 1-minute load average before and
 from __future__ import annotations
 
 import os
-import platform
 import threading
 import time
 from typing import Any
@@ -120,18 +119,18 @@ def profile_ops(lcfg: LearnerConfig, ccfg: ComputeConfig, iters: int = 3, top: i
 
 def cpu_info() -> dict[str, Any]:
     """The CPU's model name and the SIMD / matrix flags that decide which precision pays."""
-    model, flags = platform.processor() or platform.machine(), set()
+    from bench.procstat import cpu_model
+
+    flags: set[str] = set()
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("model name") and ":" in line:
-                    model = line.split(":", 1)[1].strip()
-                elif line.startswith("flags") and ":" in line:
+                if line.startswith("flags") and ":" in line:
                     flags = set(line.split(":", 1)[1].split())
                     break
     except OSError:
         pass
-    return {"model": model, "flags": {f: f in flags for f in CPU_FLAGS}, "cores": os.cpu_count()}
+    return {"model": cpu_model(), "flags": {f: f in flags for f in CPU_FLAGS}, "cores": os.cpu_count()}
 
 
 def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: int = 20,
@@ -158,22 +157,25 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
         best = float("inf")
         for _ in range(reps):
             barrier = threading.Barrier(threads)
+            spans: list[tuple[float, float]] = []
 
-            def work(fn, barrier=barrier) -> None:
+            def work(fn, barrier=barrier, spans=spans) -> None:
                 with torch.inference_mode():
-                    fn()
+                    fn()  # warm, untimed
                     barrier.wait()
+                    t0 = time.perf_counter()
                     for _ in range(gemms):
                         fn()
+                    spans.append((t0, time.perf_counter()))
 
             ths = [threading.Thread(target=work, args=(fn,)) for fn in fns[1:]]
             for th in ths:
                 th.start()
-            t0 = time.perf_counter()
             work(fns[0])
             for th in ths:
                 th.join()
-            best = min(best, time.perf_counter() - t0)
+            # only the timed GEMMs, from the first thread's start to the last one's end
+            best = min(best, max(e for _, e in spans) - min(b for b, _ in spans))
         flops = 2 * rows * hidden * hidden * gemms * threads
         out[f"{kind}_gflops_per_s"] = round(flops / best / 1e9, 1)
     return out

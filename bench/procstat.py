@@ -12,10 +12,23 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 
 def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+    """The CPU's model name with its family and model numbers: a VM's name ("AMD EPYC") alone does not
+    tell a Zen 1 (family 23) from a Zen 3 (family 25), whose GEMM rates differ by half."""
+    name, fam, model = platform.processor() or platform.machine(), None, None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = (part.strip() for part in line.partition(":"))
+            if key == "model name":
+                name = value
+            elif key == "cpu family":
+                fam = value
+            elif key == "model":
+                model = value
+            elif not line.strip():  # the first processor's block is enough
+                break
+    except OSError:
+        pass
+    return name + (f" (family {fam}, model {model})" if fam is not None and model is not None else "")
 
 
 def free_port() -> int:

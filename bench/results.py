@@ -22,7 +22,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 from datetime import UTC, datetime
@@ -241,14 +240,9 @@ def write(records_dir: Path, readme: Path | None) -> list[Path]:
 
 def machine() -> str:
     """This machine in words: CPU model and core count (and torch's version when it is loaded)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from bench.procstat import cpu_model
+
+    cpu = cpu_model()
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     text = f"{cpu}, {n} cores available"
     torch = sys.modules.get("torch")
