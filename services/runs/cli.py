@@ -312,6 +312,7 @@ def register(app: typer.Typer) -> None:
                 out, page, list(dict.fromkeys(r.config for r in cover)), record_id=record,
                 commands=sw.cover_command(cover, argv), machine_text=machine_text, headline=headline,
                 failed=outcome.failed, unfinished=len(cover) - len(page) - len(outcome.failed),
+                parked=sweep.parked([r for r in cover if r not in page]),
             )
             typer.echo(f"recorded {path}; the results page is regenerated")
         if outcome.interrupted:

@@ -26,12 +26,13 @@ when the sweep stops); a later sweep with an older checkpoint or none puts it
 back and resumes it (``parked`` in ``--dry-run``).
 
 When the runs are done, or when the sweep was stopped with some done (trained
-now or kept), the results page gets one record covering every finished run of
-the sweep and keep folders (``covering``: earlier commands' cells too, under
-the one command that makes them all) (``bench/results.py``: the
+now or kept), the results page gets one record (``bench/results.py``: the
 command, the commit, the machine, the tables of ``reproduce.tables``, every
-run's figures; a stopped sweep's says how many runs are not finished) and the
-figures of ``services/runs/figures.py`` as PNG files under ``figures/<record>/``.
+run's figures; it says how many runs of its command are not finished, and where
+each parked one got to) and the figures of ``services/runs/figures.py`` as PNG
+files under ``figures/<record>/``. The record covers every finished run of the
+sweep and keep folders (``covering``): earlier commands' cells too, under the
+one command that makes them all.
 """
 
 from __future__ import annotations
@@ -326,6 +327,11 @@ class Sweep:
             return True
         return False
 
+    def parked(self, runs: list[rp.Run]) -> dict[str, int]:
+        """The step each of ``runs`` is parked at in ``keep``, for those parked there."""
+        steps = {r.key: kp.parked_step(r.dir(self.keep), r.steps) for r in runs} if self.keep is not None else {}
+        return {k: n for k, n in steps.items() if n is not None}
+
     def request_stop(self, *_):
         self._stop.set()
 
@@ -530,10 +536,11 @@ def run_rows(sweep: Path, runs: list[rp.Run]) -> list[dict]:
 
 def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record_id: str, commands: list[str],
                   machine_text: str, headline: bool = True, failed: list[tuple[rp.Run, str]] | None = None,
-                  unfinished: int = 0) -> Path:
+                  unfinished: int = 0, parked: dict[str, int] | None = None) -> Path:
     """The sweep's record and figures in the results folder; returns the record's path.
 
-    ``unfinished``: the runs of the page's command that are not done yet (the record says so).
+    ``unfinished``: the runs of the page's command that are not done yet (the record says so);
+    ``parked``: the steps those of them parked in the keep folder got to, by run key.
     """
     from bench import results
     from services.runs import figures
@@ -560,7 +567,9 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
         notes.append(f"`{run.key}` failed ({why}); not in the tables.")
     if unfinished:
         notes.append(f"{unfinished} run(s) of the command below are not finished yet; the tables hold the "
-                     f"{len(runs)} that are. The same command continues them.")
+                     f"{len(runs)} that are. The same command continues them" + (
+                         ", the parked ones from their checkpoints: " + ", ".join(
+                             f"`{k}` at step {n:,}" for k, n in parked.items()) if parked else "") + ".")
     trained: dict[str, int] = {}
     commits = run_commits(sweep)
     for run in runs:

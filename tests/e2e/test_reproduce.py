@@ -120,6 +120,7 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     assert ck is not None, proc.output()[-3000:]
     step = json.loads((ck / "meta.json").read_text())["step"]
     assert 20 <= step < 200 and step == len(list(read_jsonl(run / "metrics.jsonl")))  # no logged step lost
+    assert any(f"`recommended/center-sac/s0` at step {step:,}" in n for n in rec["notes"]), rec["notes"]
     assert not (run / "summary.json").exists()
     r = run_cli(*args, "--dry-run", timeout=60, env=env)
     assert r.returncode == 0, r.stderr
