@@ -31,6 +31,10 @@ BAND_POINTS = 300
 MSE_FLOOR_M2 = 1e-7
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed" + ("" if n == 1 else "s")
+
+
 def run_cell(run: dict) -> str:
     c = run["cfg"]
     fault = c.supervisor.fault_kind if c.supervisor.fault_at_step > 0 else None
@@ -94,7 +98,7 @@ def plot_reward_bands(groups: dict[str, list[dict]], task: str, path: Path) -> P
         style = "--" if not CELLS[cell].curriculum else "-"
         for ax, values in ((axes[0], [r["rewards"] for r in runs]), (axes[1], [position_reward(r) for r in runs])):
             s, m, sd = band([(r["steps"], v) for r, v in zip(runs, values, strict=True)])
-            ax.plot(s, m, color=f"C{k}", ls=style, lw=1.4, label=f"{_label(cell)} ({len(runs)} seeds)")
+            ax.plot(s, m, color=f"C{k}", ls=style, lw=1.4, label=f"{_label(cell)} ({_seeds(len(runs))})")
             if sd is not None:
                 ax.fill_between(s, m - sd, m + sd, color=f"C{k}", alpha=0.2, lw=0)
     for ax, what in zip(axes, ("reward", "position term a·P"), strict=True):
@@ -166,7 +170,7 @@ def plot_grid_heatmaps(groups: dict[str, list[dict]], path: Path) -> Path | None
         coll.set_array(logm)
         ax.add_collection(coll)
         _plate(ax, groups[cell][0]["cfg"])
-        ax.set_title(f"{_label(cell)} ({n} seeds): MSE {mse:.2e} m²", fontsize=10)
+        ax.set_title(f"{_label(cell)} ({_seeds(n)}): MSE {mse:.2e} m²", fontsize=10)
     cb = fig.colorbar(coll, ax=axes, shrink=0.85)
     cb.set_label("log₁₀ MSE (m²), mean over seeds")
     fig.suptitle("Arbitrary setpoints: log-MSE at each grid point", fontsize=11)
@@ -204,7 +208,7 @@ def plot_faults(groups: dict[str, list[dict]], path: Path) -> Path | None:
                 continue
             vals = [100 * e for r in runs for e in settled_trial_errors(r)]
             data.append(vals)
-            labels.append(f"{cond}\n({len(runs)} seeds)")
+            labels.append(f"{cond}\n({_seeds(len(runs))})")
         ax.boxplot(data, showfliers=False)
         ax.set_xticks(range(1, len(labels) + 1), labels)
         for k, vals in enumerate(data):
