@@ -122,25 +122,38 @@ def lock(path: Path) -> int | None:
     return fd
 
 
-def note_start(sweep: Path, run: rp.Run, commit: str) -> None:
-    """Add the commit a run (re)starts at to ``sweep.json`` (the record says which code trained it)."""
+def note_start(sweep: Path, run: rp.Run, commit: str | None, machine: str | None = None) -> None:
+    """Add the commit a run (re)starts at, and the CPU it runs on, to ``sweep.json`` (the record says
+    which code trained it, and on what: a sweep spans sessions, and their machines differ)."""
     path = Path(sweep) / SWEEP_FILE
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         data = {}
-    commits = data.setdefault("runs", {}).setdefault(run.key, [])
-    if commit not in commits:
-        commits.append(commit)
+    for what, value in (("runs", commit), ("machines", machine)):
+        if value is None:
+            continue
+        seen = data.setdefault(what, {}).setdefault(run.key, [])
+        if value not in seen:
+            seen.append(value)
     rundir.atomic_write(path, json.dumps(data, indent=1) + "\n")
 
 
-def run_commits(sweep: Path) -> dict[str, list[str]]:
-    """{run key: the commits it was trained at}, from ``sweep.json``."""
+def run_commits(sweep: Path, field: str = "runs") -> dict[str, list[str]]:
+    """{run key: the commits it was trained at}, from ``sweep.json`` (``field="machines"``: the CPUs)."""
     try:
-        return json.loads((Path(sweep) / SWEEP_FILE).read_text()).get("runs", {})
+        return json.loads((Path(sweep) / SWEEP_FILE).read_text()).get(field, {})
     except (OSError, json.JSONDecodeError):
         return {}
+
+
+def copy_notes(src: Path, dest: Path, run: rp.Run) -> None:
+    """The commits and CPUs ``src``'s ``sweep.json`` has for ``run``, added to ``dest``'s."""
+    machines = run_commits(src, "machines").get(run.key, [])
+    for c in run_commits(src).get(run.key, []):
+        note_start(dest, run, c)
+    for m in machines:
+        note_start(dest, run, None, m)
 
 
 class _Child:
@@ -282,15 +295,13 @@ class Sweep:
             except (OSError, ValueError, KeyError) as e:  # the disk, or a run directory missing a file
                 self.say(f"{run.key}: could not keep it in {self.keep}: {e}")
                 return
-        for c in run_commits(self.sweep).get(run.key, []):
-            note_start(self.keep, run, c)
+        copy_notes(self.sweep, self.keep, run)
 
     def restore(self, run: rp.Run) -> None:
         """Put a kept run into the sweep folder, as if trained there (the commits it was trained at too)."""
         assert self.keep is not None
         kp.restore_run(run.dir(self.keep), run.dir(self.sweep))
-        for c in run_commits(self.keep).get(run.key, []):
-            note_start(self.sweep, run, c)
+        copy_notes(self.keep, self.sweep, run)
 
     def park(self, run: rp.Run) -> None:
         """Park the unfinished run's newest checkpoint in ``keep`` (with the commits it was trained at),
@@ -303,16 +314,14 @@ class Sweep:
             self.say(f"{run.key}: could not park it in {self.keep}: {e}")  # while it was read; tried again later
             return
         if step is not None:
-            for c in run_commits(self.sweep).get(run.key, []):
-                note_start(self.keep, run, c)
+            copy_notes(self.sweep, self.keep, run)
             self.say(f"parked {run.key} at step {step} in {self.keep}")
 
     def unpark(self, run: rp.Run) -> int:
         """Put the run parked in ``keep`` into the sweep folder (the commits it was trained at too)."""
         assert self.keep is not None
         step = kp.unpark_run(run.dir(self.keep), run.dir(self.sweep))
-        for c in run_commits(self.keep).get(run.key, []):
-            note_start(self.sweep, run, c)
+        copy_notes(self.keep, self.sweep, run)
         return step
 
     def finished(self, run: rp.Run) -> bool:
@@ -338,12 +347,14 @@ class Sweep:
     def run(self) -> Outcome:
         import shutil
 
+        from bench.procstat import cpu_model
         from bench.results import commit as current_commit
 
         check_settings(self.sweep, self.opts.settings())
         if self.keep is not None:
             check_settings(self.keep, self.opts.settings(), flag="--keep")
         commit = current_commit()
+        machine = cpu_model()
         res = Outcome()
         todo = []
         restored = 0
@@ -392,7 +403,7 @@ class Sweep:
                     except OSError:
                         os.close(fd)
                         raise
-                    note_start(self.sweep, run, commit)
+                    note_start(self.sweep, run, commit, machine)
                     started += 1
                     self.say(f"{started}/{total} start {run.key} ({how}, {run.steps} steps)")
                     running.append(_Child(run, args, self.log_path(run), fd))
@@ -580,7 +591,14 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
         notes.append("The runs were trained at commit(s) " + ", ".join(
             f"`{c[:12]}{' with uncommitted changes' if c.endswith('+dirty') else ''}` ({n} run(s))"
             for c, n in sorted(trained.items())) + "; the page was made at the commit below.")
-    notes.append("Compute per run: its training wall time (over all its resumes) plus its last evaluation's.")
+    on: dict[str, int] = {}
+    machines = run_commits(sweep, "machines")
+    for run in runs:
+        for m in machines.get(run.key, ["a CPU not recorded (trained before the sweep noted it)"]):
+            on[m] = on.get(m, 0) + 1
+    notes.append("The runs were trained on " + ", ".join(f"{m} ({n} run(s))" for m, n in sorted(on.items()))
+                 + ": compute per run is that machine's (its training wall time over all its resumes, "
+                 "plus its last evaluation's).")
     return results.record(
         record_id,
         f"The paper's experiments reproduced ({', '.join(f'`{c}`' for c in configs)})",

@@ -41,9 +41,14 @@ def test_reproduce_runs_two_cells_writes_the_page_and_skips_finished_runs(tmp_pa
     trained = json.loads((sweep / "sweep.json").read_text())["runs"]  # the commit each run was trained at
     assert sorted(trained) == ["recommended/arbitrary-sac/s0", "recommended/center-mppi/s0"]
     assert all(len(c) == 1 and len(c[0]) >= 40 for c in trained.values())
+    from bench.procstat import cpu_model
+
+    cpus = json.loads((sweep / "sweep.json").read_text())["machines"]  # and the CPU it was trained on
+    assert cpus == {k: [cpu_model()] for k in trained}
 
     rec = json.loads((results / "records" / "reproduce.json").read_text())
     assert [r["cell"] for r in rec["runs"]] == ["center-mppi", "arbitrary-sac"]
+    assert any(f"trained on {cpu_model()} (2 run(s))" in n for n in rec["notes"]), rec["notes"]
     assert rec["commands"][0].startswith("softstewart reproduce --cells center-mppi,arbitrary-sac")
     assert str(tmp_path) not in json.dumps(rec["commands"])  # no path of this machine in the record
     t3 = rec["tables"][rec["headline"]]

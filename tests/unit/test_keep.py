@@ -151,7 +151,7 @@ def test_an_unfinished_run_is_parked_and_a_fresh_machine_resumes_it_from_there(t
     run = rp.plan_runs(["recommended"], ["center-mppi"], [0], steps=50)[0]
     first, keep, fresh = tmp_path / "first", tmp_path / "keep", tmp_path / "fresh"
     src, size = _unfinished_run(run.dir(first), 50, 20)
-    sw.note_start(first, run, "abc123")
+    sw.note_start(first, run, "abc123", "CPU A (family 25, model 1)")
     s1 = sw.Sweep(first, [run], rp.Options(), stream=None, keep=keep)
     sw.check_settings(keep, rp.Options().settings(), flag="--keep")
     s1.park(run)
@@ -170,7 +170,8 @@ def test_an_unfinished_run_is_parked_and_a_fresh_machine_resumes_it_from_there(t
     ck = rundir.latest_checkpoint(got)
     assert ck.name == "ckpt-000000020" and (ck / rundir.AGENT_FILE).read_bytes() == b"agent-20"
     assert rundir.open_checkpoint(ck).state() == {"rng": 20}
-    assert sw.run_commits(fresh) == {run.key: ["abc123"]}  # which code trained it so far
+    assert sw.run_commits(fresh) == {run.key: ["abc123"]}  # which code trained it so far, and on what
+    assert sw.run_commits(fresh, "machines") == {run.key: ["CPU A (family 25, model 1)"]}
     assert sw.inspect(run, fresh) == "resume" and s2.plan()[0][1] == "resume"  # the sweep's own copy now
 
     # the sweep folder got further than what is parked: its own checkpoint wins
