@@ -254,14 +254,15 @@ def machine() -> str:
 def commit(repo: Path = REPO) -> str:
     """The checked-out commit of ``repo`` (with ``+dirty`` when its tree has uncommitted changes).
 
-    The results folder's own files (records, figures, kept runs) do not count: a sweep writing its
-    figures, or keeping a finished run, changes no code that measures anything.
+    The results folder's own files (records, figures, kept runs) and the README, whose headline
+    table this module writes from them, do not count: a sweep writing its page, or keeping a
+    finished run, changes no code that measures anything.
     """
     try:
         h = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
                            timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                ":(exclude)docs/results"], cwd=repo,
+                                ":(exclude)docs/results", ":(exclude)README.md"], cwd=repo,
                                capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"

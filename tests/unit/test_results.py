@@ -128,12 +128,15 @@ def test_a_records_commit_counts_changed_code_but_not_the_results_folders_own_fi
     (tmp_path / "docs" / "results").mkdir(parents=True)
     (tmp_path / "docs" / "results" / "results.md").write_text("page\n")
     (tmp_path / "code.py").write_text("x = 1\n")
+    (tmp_path / "README.md").write_text("headline\n")
     git("init", "-q")
     git("add", ".")
     git("commit", "-q", "-m", "c")
     clean = results.commit(tmp_path)
     assert len(clean) == 40
     (tmp_path / "docs" / "results" / "results.md").write_text("page, redrawn by a sweep\n")
+    assert results.commit(tmp_path) == clean
+    (tmp_path / "README.md").write_text("headline, regenerated from the records\n")
     assert results.commit(tmp_path) == clean
     (tmp_path / "code.py").write_text("x = 2\n")
     assert results.commit(tmp_path) == clean + "+dirty"
