@@ -89,9 +89,9 @@ def planner(
     roof = out["roofline"]
     for prec, c in out["plans"].items():
         typer.echo(
-            f"{algo} K={samples} H={horizon} {prec}: {c['gflop_per_plan']} GFLOP/plan, median {c['plan_ms']['median']} ms, "
+            f"{algo} K={samples} H={horizon} {prec} ({c.get('kernel', '?')}): {c['gflop_per_plan']} GFLOP/plan, median {c['plan_ms']['median']} ms, "
             f"p99 {c['plan_ms']['p99']} ms, {c['gflops_per_s']} GFLOP/s; {c.get('fraction_of_roofline', 0):.0%} of "
-            f"this machine's {prec} GEMM ({_roof(c, roof, prec)} GFLOP/s), the median of "
+            f"this machine's {_prec(prec)} GEMM ({_roof(c, roof, prec)} GFLOP/s), the median of "
             f"{c.get('paired', {}).get('rounds', 1)} rounds each timed right after its GEMM"
         )
     p = out["precision"]
@@ -109,14 +109,23 @@ def planner(
         )
 
 
+def _prec(key: str) -> str:
+    """A plan entry's precision ("fp32-torch": fp32 on torch ops alone)."""
+    return key.split("-")[0]
+
+
+def _kernels(kernel: str) -> str:
+    return "torch ops" if kernel == "torch" else f"{kernel} kernels"
+
+
 def _roof(plan: dict, roof: dict, prec: str) -> float | None:
     """The GEMM rate a plan's fraction was taken of: the median of its paired rounds' rooflines."""
-    return plan.get("paired", {}).get("roofline_gflops_per_s_median", roof.get(prec + "_gflops_per_s"))
+    return plan.get("paired", {}).get("roofline_gflops_per_s_median", roof.get(_prec(prec) + "_gflops_per_s"))
 
 
 def _record(name: str, commands: list[str], out: dict, machine_text: str) -> None:
     roof = out.get("roofline", {})
-    rows = [{"device": f"cpu, {prec}", "median_ms": m["plan_ms"]["median"], "p99_ms": m["plan_ms"]["p99"],
+    rows = [{"device": f"cpu, {_prec(prec)}, {_kernels(m.get('kernel', 'torch'))}", "median_ms": m["plan_ms"]["median"], "p99_ms": m["plan_ms"]["p99"],
              "gflops": m["gflops_per_s"], "gflop_per_plan": m["gflop_per_plan"],
              "roofline": _roof(m, roof, prec), "fraction": m.get("fraction_of_roofline")}
             for prec, m in out.get("plans", {}).items()]

@@ -9,7 +9,8 @@ MaxDiff's 4×4 covariances and the softmax are not counted.
 
 The roofline is measured in the same run: the rollout's dominant GEMM (a chunk of
 rows through an h×h hidden layer) on as many threads as the planner uses, in fp32
-(MKL ``addmm``) and bf16 (oneDNN), the best of several repeats; the planner's
+(MKL's GEMM through ``torch.mm``: no bias, which the fused rollout folds into its next
+pass) and bf16 (oneDNN), the best of several repeats; the planner's
 fraction is its GFLOP/s over the roofline of the same precision, the median over
 rounds that each time a few plans right after a roofline (``paired_fraction``).
 
@@ -135,7 +136,7 @@ def cpu_info() -> dict[str, Any]:
 
 def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: int = 20,
                   kinds: tuple[str, ...] = ("fp32", "bf16")) -> dict[str, Any]:
-    """GFLOP/s of ``threads`` concurrent [rows, h] @ [h, h] GEMMs, fp32 (addmm) and bf16 (oneDNN).
+    """GFLOP/s of ``threads`` concurrent [rows, h] @ [h, h] GEMMs, fp32 (mm) and bf16 (oneDNN).
 
     Each thread single-threaded on its own operands, as the planner's workers run (or one
     thread with torch's intra-op threads when the planner has one worker); best of ``reps``.
@@ -148,7 +149,7 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
             b = torch.randn(hidden)
             if kind == "fp32":
                 o = torch.empty(rows, hidden)
-                return lambda: torch.addmm(b, a, w.t(), out=o)
+                return lambda: torch.mm(a, w.t(), out=o)
             ab, wb, bb = a.bfloat16(), w.bfloat16(), b.bfloat16()
             wp = torch.ops.mkldnn._reorder_linear_weight(wb, rows)
             return lambda: torch.ops.mkldnn._linear_pointwise(ab, wp, bb, "none", [], "")
@@ -203,12 +204,19 @@ def paired_fraction(agent, obs: np.ndarray, flops: int, rows: int, hidden: int, 
                 float(np.median(roofs)), 1)}
 
 
-def plan_stats(lcfg: LearnerConfig, ccfg: ComputeConfig, iters: int, breakdown: bool = True) -> dict[str, Any]:
+def plan_stats(lcfg: LearnerConfig, ccfg: ComputeConfig, iters: int, breakdown: bool = True,
+               fused: bool = True) -> dict[str, Any]:
     """Plan-time statistics and GFLOP/s of one configuration (no training), with a time breakdown, and
-    its fraction of the machine's GEMM roofline in the same precision (``paired_fraction``)."""
+    its fraction of the machine's GEMM roofline in the same precision (``paired_fraction``).
+
+    ``fused=False`` plans with torch ops only (the fp32 rollout without ``rollout_kernels.c``), to show
+    what the fused kernels gain in the same run."""
     agent, obs = budget.synthetic_agent(lcfg, ccfg)
     try:
-        out = budget.measure(lcfg, ccfg, iters=iters, agent_obs=(agent, obs))
+        if not fused:
+            agent.engine.torch_ops_only()
+        out = {"kernel": agent.engine.kernel(ccfg.precision)}
+        out.update(budget.measure(lcfg, ccfg, iters=iters, agent_obs=(agent, obs)))
         flops = plan_flops(lcfg.samples, lcfg.horizon, tuple(lcfg.model_hidden), lcfg.algo == "maxdiff")
         out["gflops_per_s"] = round(flops / (out["plan_ms"]["median"] * 1e-3) / 1e9, 2)
         out["gflop_per_plan"] = round(flops / 1e9, 3)
@@ -292,6 +300,9 @@ def run(
     for prec in precisions:
         out["plans"][prec] = plan_stats(lcfg, replace_learner(ccfg, precision=prec), iters)
     fp32 = out["plans"]["fp32"]
+    if fp32["kernel"] != "torch":  # the same plans on torch ops alone: what the fused kernels gain
+        out["plans"]["fp32-torch"] = plan_stats(lcfg, replace_learner(ccfg, precision="fp32"), iters,
+                                                breakdown=False, fused=False)
     out["roofline"] = gemm_roofline(fp32["rows_per_chunk"], max(lcfg.model_hidden), fp32["roofline_threads"])
     out["torch_threads"] = torch.get_num_threads()
     pick = replace_learner(ccfg, precision=chosen.precision)

@@ -19,7 +19,9 @@ matrices once per plan, so the rollout is nothing but GEMMs, in-place ReLUs
 and one add per step, on preallocated buffers (see ``RolloutEngine``).
 
 Two precisions (``compute.precision``; ``services/learner/precision.py`` picks one
-by measurement): "fp32", MKL's ``addmm`` into preallocated buffers; "bf16", oneDNN
+by measurement): "fp32", on a CPU one C call per chunk of samples (``rollout_kernels``:
+the 200² layers on MKL's sgemm, the thin layers, ReLUs and heads fused around them), else
+MKL's ``addmm`` into preallocated buffers; "bf16", oneDNN
 linear layers with the bias and ReLU fused and the weights prepacked for the chunk
 size, on machines with bf16 matrix units (AMX) several times faster than fp32. In
 bf16 only the net's weights and activations are rounded: the state the rollout
@@ -39,6 +41,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from services.learner import rollout_kernels
 from shared.observation import ACT_DIM, OBS_DIM
 
 PRED_DIMS = 7  # dims 0..6 are predicted; 7, 8 (setpoint) are carried
@@ -318,6 +321,7 @@ class RolloutEngine:
         device: torch.device | str = "cpu",
         workers: int = 1,
         chunk_rows: int = 0,
+        fused: bool = True,
     ):
         self.device = torch.device(device)
         if workers < 1:
@@ -326,12 +330,39 @@ class RolloutEngine:
             workers, chunk_rows = 1, 0  # one CUDA stream; splitting only adds launches
         self.workers = workers
         self.chunk_rows = chunk_rows
+        # the fp32 CPU rollout in C where this machine builds it (rollout_kernels.py)
+        self.kernels, self._kernels_why = (None, "not asked") if not fused else (
+            rollout_kernels.load() if self.device.type == "cpu" else (None, "not on a CPU"))
         self._pool = None
         if workers > 1:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="rollout")
         self._bufs: dict[int, dict[str, torch.Tensor]] = {}
+
+    def kernel(self, precision: str = "fp32") -> str:
+        """Which kernels a rollout in ``precision`` runs now: "onednn-bf16", "fused-avx2" / "fused-c", or "torch".
+
+        The fused kernels are single-threaded: with torch's intra-op threads above one (a single
+        planner worker on a multi-core machine), torch's ops run the rollout instead.
+        """
+        if precision == "bf16":
+            return "onednn-bf16"
+        if self.kernels is None or torch.get_num_threads() != 1:
+            return "torch"
+        return self.kernels.name
+
+    def torch_ops_only(self) -> None:
+        """Roll out on torch's ops even where the fused kernels run (to compare the two)."""
+        self.kernels, self._kernels_why = None, "not asked"
+
+    @property
+    def kernel_why(self) -> str:
+        """Why the fp32 rollout runs on torch's ops ("" when it runs the fused kernels)."""
+        if self.kernels is None:
+            return self._kernels_why
+        n = torch.get_num_threads()
+        return "" if n == 1 else f"torch runs {n} intra-op threads, the fused kernels one"
 
     def close(self) -> None:
         if self._pool is not None:
@@ -354,6 +385,9 @@ class RolloutEngine:
                 for i, h in enumerate(hidden):
                     b[f"{name}{i}"] = torch.empty(rows, h, device=dev)
             b["dT"] = torch.empty(-(-PRED_DIMS // 8) * 8, rows, device=dev)
+            b["s8"] = torch.zeros(rows, -(-PRED_DIMS // 8) * 8, device=dev)  # the fused rollout's scratch
+            b["fa"] = torch.empty(rows * max(hidden), device=dev)
+            b["fb"] = torch.empty(rows * max(hidden), device=dev)
             b["q"] = torch.empty(rows, device=dev)
             self._bufs[worker] = b
         return b
@@ -392,7 +426,12 @@ class RolloutEngine:
         def work(worker: int) -> None:
             with torch.inference_mode():
                 buf = self._buffers(worker, rows, net.hidden)
-                kernel = self._rollout_rows_bf16 if net.precision == "bf16" else self._rollout_rows
+                if net.precision == "bf16":
+                    kernel = self._rollout_rows_bf16
+                elif self.kernel() != "torch":
+                    kernel = functools.partial(self._rollout_rows_fused, self.kernels)
+                else:
+                    kernel = self._rollout_rows
                 while (i := next(counter)) < len(chunks):
                     kernel(net, buf, x0, u_t, *chunks[i], score, states, dims)
 
@@ -441,6 +480,18 @@ class RolloutEngine:
             if states is not None:
                 states[step, c0:c1] = s.index_select(1, dims)
         sc.add_(t["bv_out"] * horizon)
+
+    @staticmethod
+    def _rollout_rows_fused(kern, net, buf, x0, u_t, c0, c1, score, states, dims) -> None:
+        # the whole chunk in one call of rollout_kernels.c (each net's first layer with its ReLU, the
+        # 200² layers on torch's own sgemm, the heads with the ReLU before them and the state update)
+        n = c1 - c0
+        s = buf["s8"][:n]  # s padded to 8 columns: the dynamics head's zero row adds 0 to the eighth
+        s[:, :PRED_DIMS].copy_(x0[:PRED_DIMS].expand(n, PRED_DIMS))
+        sc = score[c0:c1]
+        kern.rollout(net.t, net.n_hidden_layers, s, u_t[:, c0:c1], (buf["fa"], buf["fb"]), sc,
+                     None if states is None else states[:, c0:c1], [] if dims is None else dims.tolist())
+        sc.add_(net.t["bv_out"] * u_t.shape[0])
 
     @staticmethod
     def _rollout_rows_bf16(net, buf, x0, u_t, c0, c1, score, states, dims) -> None:

@@ -28,7 +28,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -69,6 +69,10 @@ class PrecisionChoice:
     bf16_ms: float | None = None
     agreement: Agreement | None = None
     reason: str = ""
+    # the rollout's kernels in that precision: "fused-avx2" / "fused-c" (fp32, rollout_kernels.c),
+    # "torch" (fp32 where that C could not be built: see kernel_why), "onednn-bf16"
+    kernel: str = ""
+    kernel_why: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -226,7 +230,13 @@ def compare(
     return times["fp32"], times[low], agreement(ref, lows, u0s, temperature)
 
 
-def choose(
+def choose(requested: str, engine: RolloutEngine, hidden: tuple[int, ...], **kw: Any) -> PrecisionChoice:
+    """The precision the planner uses (``_choose``), with the kernels the engine runs it on."""
+    c = _choose(requested, engine, hidden, **kw)
+    return replace(c, kernel=engine.kernel(c.precision), kernel_why=engine.kernel_why)
+
+
+def _choose(
     requested: str,
     engine: RolloutEngine,
     hidden: tuple[int, ...],

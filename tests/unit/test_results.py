@@ -105,7 +105,7 @@ def test_bench_planner_records_its_figures(tmp_path, monkeypatch):
     out = json.loads(res.output)
     rec = json.loads((tmp_path / "records" / "plan-smoke.json").read_text())
     fp32 = rec["tables"][0]["rows"][0]
-    assert fp32["device"] == "cpu, fp32" and fp32["median_ms"] == out["plans"]["fp32"]["plan_ms"]["median"]
+    assert fp32["device"].startswith("cpu, fp32, ") and fp32["median_ms"] == out["plans"]["fp32"]["plan_ms"]["median"]
     # the fraction is of the GEMM rate measured beside the plans, round by round
     paired = out["plans"]["fp32"]["paired"]
     assert fp32["roofline"] == paired["roofline_gflops_per_s_median"] and len(paired["per_round"]) == paired["rounds"]
