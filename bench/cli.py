@@ -94,6 +94,10 @@ def planner(
             f"this machine's {_prec(prec)} GEMM ({_roof(c, roof, prec)} GFLOP/s), the median of "
             f"{c.get('paired', {}).get('rounds', 1)} rounds each timed right after its GEMM"
         )
+    if "core_scaling" in out:
+        typer.echo(f"the GEMM on {out['plans']['fp32']['roofline_threads']} threads runs {out['core_scaling']}x "
+                   "its one-thread rate" + ("" if out["core_scaling"] >= 1.6 else
+                                            ": these cores do not scale now, read the one-core fraction"))
     p = out["precision"]
     typer.echo(f"compute.precision = {p['requested']}: plans in {p['precision']} ({p['reason']}; load {out['load_avg_1m_before']})")
     if "cuda" in out:
@@ -125,8 +129,9 @@ def _roof(plan: dict, roof: dict, prec: str) -> float | None:
 
 def _record(name: str, commands: list[str], out: dict, machine_text: str) -> None:
     roof = out.get("roofline", {})
-    rows = [{"device": f"cpu, {_prec(prec)}, {_kernels(m.get('kernel', 'torch'))}", "median_ms": m["plan_ms"]["median"], "p99_ms": m["plan_ms"]["p99"],
-             "gflops": m["gflops_per_s"], "gflop_per_plan": m["gflop_per_plan"],
+    rows = [{"device": f"cpu, {_prec(prec)}, {_kernels(m.get('kernel', 'torch'))}"
+             + (", one worker on one core" if prec.endswith("one-core") else ""),
+             "median_ms": m["plan_ms"]["median"], "p99_ms": m["plan_ms"]["p99"], "gflops": m["gflops_per_s"], "gflop_per_plan": m["gflop_per_plan"],
              "roofline": _roof(m, roof, prec), "fraction": m.get("fraction_of_roofline")}
             for prec, m in out.get("plans", {}).items()]
     if "cuda" in out:
@@ -137,6 +142,9 @@ def _record(name: str, commands: list[str], out: dict, machine_text: str) -> Non
                            ["gflops", "GFLOP/s"], ["gflop_per_plan", "GFLOP per plan"],
                            ["roofline", "This machine's GEMM (GFLOP/s)"], ["fraction", "Fraction of it"]],
                "rows": rows}]
+    if "core_scaling" in out:
+        tables[0]["caption"] = (f"The fraction is of the GEMM on as many threads as the planner's workers; that "
+                                f"GEMM ran {out['core_scaling']}x its one-thread rate in this run.")
     if "realtime" in out:
         r = out["realtime"]
         tables.append({"caption": "Largest K holding the period with training running:",

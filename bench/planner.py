@@ -21,6 +21,7 @@ machine may be shared: every result carries the 1-minute load average before and
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 import time
@@ -139,7 +140,8 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
     """GFLOP/s of ``threads`` concurrent [rows, h] @ [h, h] GEMMs, fp32 (mm) and bf16 (oneDNN).
 
     Each thread single-threaded on its own operands, as the planner's workers run (or one
-    thread with torch's intra-op threads when the planner has one worker); best of ``reps``.
+    thread with torch's intra-op threads when the planner has one worker), ``gemms`` GEMMs per
+    thread in all, pulled from a shared counter; best of ``reps``.
     """
     out: dict[str, Any] = {"shape": [rows, hidden, hidden], "threads": threads}
     for kind in [k for k in kinds if k == "fp32" or (k == "bf16" and bf16_available())]:
@@ -159,13 +161,16 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
         for _ in range(reps):
             barrier = threading.Barrier(threads)
             spans: list[tuple[float, float]] = []
+            # the threads pull the GEMMs from one counter, as the planner's workers pull its chunks:
+            # a core that a shared host slows down for a while then does fewer of them
+            counter = itertools.count()
 
-            def work(fn, barrier=barrier, spans=spans) -> None:
+            def work(fn, barrier=barrier, spans=spans, counter=counter) -> None:
                 with torch.inference_mode():
                     fn()  # warm, untimed
                     barrier.wait()
                     t0 = time.perf_counter()
-                    for _ in range(gemms):
+                    while next(counter) < gemms * threads:
                         fn()
                     spans.append((t0, time.perf_counter()))
 
@@ -303,6 +308,15 @@ def run(
     if fp32["kernel"] != "torch":  # the same plans on torch ops alone: what the fused kernels gain
         out["plans"]["fp32-torch"] = plan_stats(lcfg, replace_learner(ccfg, precision="fp32"), iters,
                                                 breakdown=False, fused=False)
+    if fp32["roofline_threads"] > 1:
+        # one worker on one core against one core's GEMM: the kernels' own efficiency. A host whose
+        # cores do not scale (vCPUs on one core's SMT siblings, a busy neighbour) lowers the W-thread
+        # GEMM more than a plan, whose light passes overlap the other worker's GEMMs: it can pass 100 %
+        one = replace_learner(ccfg, precision="fp32", plan_workers=1, threads=1)
+        out["plans"]["fp32-one-core"] = plan_stats(lcfg, one, iters, breakdown=False)
+        set_threads(ccfg)
+        out["core_scaling"] = round(fp32["paired"]["roofline_gflops_per_s_median"]
+                                    / out["plans"]["fp32-one-core"]["paired"]["roofline_gflops_per_s_median"], 2)
     out["roofline"] = gemm_roofline(fp32["rows_per_chunk"], max(lcfg.model_hidden), fp32["roofline_threads"])
     out["torch_threads"] = torch.get_num_threads()
     pick = replace_learner(ccfg, precision=chosen.precision)

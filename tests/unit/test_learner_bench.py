@@ -50,6 +50,14 @@ def test_bench_planner_prints_json_with_the_figures():
     assert out["roofline"]["fp32_gflops_per_s"] > 0 and 0 < fp32["fraction_of_roofline"]
     assert out["cpu"]["model"] and "amx_bf16" in out["cpu"]["flags"]
     assert out["precision"]["requested"] == "auto" and out["precision"]["precision"] in out["plans"]
+    # the kernels it planned on; where they are the fused ones, torch's ops beside them in the same run
+    assert fp32["kernel"] == out["precision"]["kernel"] and fp32["kernel"] in ("torch", "fused-avx2", "fused-c")
+    if fp32["kernel"] != "torch":
+        assert out["plans"]["fp32-torch"]["kernel"] == "torch"
+    # the preset's two workers: the same plans on one worker and one core, against one core's GEMM
+    assert fp32["roofline_threads"] == 2
+    one = out["plans"]["fp32-one-core"]
+    assert one["roofline_threads"] == 1 and one["fraction_of_roofline"] > 0 and out["core_scaling"] > 0
 
 
 def test_bench_planner_realtime_search_reports_k_max():
