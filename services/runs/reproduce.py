@@ -404,7 +404,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
         paper = PAPER_TABLE3.get((cell.task, cell.algo), (None, None))
         t3_rows.append({
             "config": config, "task": cell.task, "algo": ALGO_NAMES[cell.algo], "steps": st["steps"],
-            "k": _k(st) if cell.algo != "sac" else "—", "seeds": f"{st['n']} ({_seed_text(st['seeds'])})",
+            "k": _k(st) if cell.algo != "sac" else "—", "seeds": f"{st['n']} ({seed_text(st['seeds'])})",
             "err": _cm(st["mean_error_m"]), "std": _cm(st["std_error_m"]),
             "spread": _cm(st["mean_error_m_seed_sd"]), "mse": st["mse_m2"], "arc": st["arc_length_m"],
             "paper_err": paper[0], "paper_std": paper[1], "min": _min(st["compute_s_per_run"]),
@@ -517,7 +517,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
                     ["device", "Device"], ["plan", "Plan p50 (ms)", ".1f"], ["min", "Compute per run (min)", mins],
                     ["total_h", "Compute, all seeds (h)", ".2f"]],
         "rows": [
-            {"config": c, "cell": n, "seeds": _seed_text(st["seeds"]), "steps": st["steps"],
+            {"config": c, "cell": n, "seeds": seed_text(st["seeds"]), "steps": st["steps"],
              "k": _k(st) if CELLS[n].algo != "sac" else "—",
              "device": ", ".join(st["devices"]), "plan": st["plan_ms_p50"], "min": _min(st["compute_s_per_run"]),
              "total_h": st["compute_s"] / 3600}
@@ -546,12 +546,12 @@ def _ours_text(cmp: dict, metric: str, unit: str) -> str:
     return text
 
 
-def _seed_text(seeds: Sequence[int]) -> str:
-    """0, 1, 2, 3, 4 → 0-4; 0, 2 → 0, 2."""
+def seed_text(seeds: Sequence[int], sep: str = ", ") -> str:
+    """0, 1, 2, 3, 4 → 0-4; 0, 2 → 0, 2 (``sep=","``: as ``--seeds`` takes them)."""
     s = sorted(seeds)
     if len(s) > 2 and s == list(range(s[0], s[-1] + 1)):
         return f"{s[0]}-{s[-1]}"
-    return ", ".join(map(str, s))
+    return sep.join(map(str, s))
 
 
 def cell_of(task: str, algo: str, fault_kind: str | None, curriculum_steps: int) -> str:

@@ -498,10 +498,8 @@ def cover_command(cover: list[rp.Run], argv: list[str]) -> list[str]:
 
     cells = list(dict.fromkeys(r.cell.name for r in cover))
     configs = list(dict.fromkeys(r.config for r in cover))
-    seeds = sorted({r.seed for r in cover})
     cell_arg = "all" if cells == list(rp.CELLS) else ",".join(cells)
-    seed_arg = f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1)) \
-        else ",".join(map(str, seeds))
+    seed_arg = rp.seed_text({r.seed for r in cover}, sep=",")
     prefix = f"softstewart reproduce --cells {cell_arg}" + (
         "" if configs == ["recommended"] else f" --configs {','.join(configs)}") + f" --seeds {seed_arg}"
     return results.reproducible(prefix, argv, drop=("--out", "--keep", "--cells", "--configs", "--seeds"))
