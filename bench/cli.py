@@ -92,7 +92,7 @@ def planner(
             f"{algo} K={samples} H={horizon} {prec} ({c.get('kernel', '?')}): {c['gflop_per_plan']} GFLOP/plan, median {c['plan_ms']['median']} ms, "
             f"p99 {c['plan_ms']['p99']} ms, {c['gflops_per_s']} GFLOP/s; {c.get('fraction_of_roofline', 0):.0%} of "
             f"this machine's {_prec(prec)} GEMM ({_roof(c, roof, prec)} GFLOP/s), the median of "
-            f"{c.get('paired', {}).get('rounds', 1)} rounds each timed right after its GEMM"
+            f"{c.get('paired', {}).get('rounds', 1)} rounds, each its fastest plan against its GEMM's best"
         )
     if "core_scaling" in out:
         typer.echo(f"the GEMM on {out['plans']['fp32']['roofline_threads']} threads runs {out['core_scaling']}x "

@@ -12,7 +12,8 @@ rows through an h×h hidden layer) on as many threads as the planner uses, in fp
 (MKL's GEMM through ``torch.mm``: no bias, which the fused rollout folds into its next
 pass) and bf16 (oneDNN), the best of several repeats; the planner's
 fraction is its GFLOP/s over the roofline of the same precision, the median over
-rounds that each time a few plans right after a roofline (``paired_fraction``).
+rounds that each time a few plans right after a roofline, the best of each against the
+best of the other (``paired_fraction``).
 
 "With training running" and "holds the period": see ``services/learner/budget.py``
 (the search the learner service also runs for ``learner.samples = 0``). The
@@ -34,6 +35,7 @@ from services.learner import budget
 from services.learner.budget import replace_struct as replace_learner
 from services.learner.mbrl import set_threads
 from services.learner.model import RolloutEngine, bf16_available
+from services.learner.rollout_kernels import match_blas_threads
 from shared.config import ComputeConfig, LearnerConfig, replace
 
 CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
@@ -166,6 +168,7 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
             counter = itertools.count()
 
             def work(fn, barrier=barrier, spans=spans, counter=counter) -> None:
+                match_blas_threads()  # as the planner's workers run MKL
                 with torch.inference_mode():
                     fn()  # warm, untimed
                     barrier.wait()
@@ -188,21 +191,24 @@ def gemm_roofline(rows: int, hidden: int, threads: int, reps: int = 7, gemms: in
 
 
 def paired_fraction(agent, obs: np.ndarray, flops: int, rows: int, hidden: int, threads: int, precision: str,
-                    rounds: int = 7, plans: int = 5) -> dict[str, Any]:
+                    rounds: int = 9, plans: int = 5) -> dict[str, Any]:
     """The plan's fraction of the roofline, each round's plans timed right after that round's roofline.
 
     A shared host's speed drifts over seconds (other tenants), and a roofline measured once before
     or after the plans moved the fraction by ±5 %; the median of per-round ratios cancels the drift.
+    Both sides of a round take their best time (the roofline its best of 3 repeats, the plans their
+    fastest of ``plans``): a neighbour only ever slows either down, and a best against a median had
+    read the plans' share of that slowing as the kernels' own.
     """
     fractions, roofs = [], []
     for _ in range(rounds):
         roof = gemm_roofline(rows, hidden, threads, reps=3, kinds=(precision,))[f"{precision}_gflops_per_s"]
-        ms = []
+        best = float("inf")
         for _ in range(plans):
             t0 = time.perf_counter()
             agent.act(obs)
-            ms.append(time.perf_counter() - t0)
-        fractions.append(flops / float(np.median(ms)) / 1e9 / roof)
+            best = min(best, time.perf_counter() - t0)
+        fractions.append(flops / best / 1e9 / roof)
         roofs.append(roof)
     return {"fraction": round(float(np.median(fractions)), 3), "rounds": rounds, "plans_per_round": plans,
             "per_round": [round(f, 3) for f in fractions], "roofline_gflops_per_s_median": round(

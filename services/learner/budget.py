@@ -25,6 +25,7 @@ import msgspec
 import numpy as np
 
 from services.learner.precision import synthetic_transitions
+from services.learner.rollout_kernels import match_blas_threads
 from shared.config import ComputeConfig, LearnerConfig
 
 PAPER_SAMPLES = 4096
@@ -78,6 +79,7 @@ def measure(
         stop = threading.Event()
 
         def trainer() -> None:
+            match_blas_threads()  # as the learner service's training thread does
             while not stop.is_set():
                 t0 = time.perf_counter()
                 agent.update()

@@ -424,6 +424,7 @@ class RolloutEngine:
         counter = itertools.count()
 
         def work(worker: int) -> None:
+            rollout_kernels.match_blas_threads()  # MKL in this thread as torch says (1 in split workers)
             with torch.inference_mode():
                 buf = self._buffers(worker, rows, net.hidden)
                 if net.precision == "bf16":

@@ -26,7 +26,8 @@ import platform
 import shutil
 import subprocess
 import tempfile
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -149,6 +150,39 @@ def _torch_sgemm() -> tuple[int | None, str]:
                 break
             return ctypes.cast(fn, ctypes.c_void_p).value, ""
     return None, "torch's CPU library exports no sgemm_ (a torch built without MKL)"
+
+
+@functools.cache
+def _mkl_set_local() -> Callable[[int], int] | None:
+    """MKL's ``MKL_Set_Num_Threads_Local`` in torch's CPU library, or None (a torch without MKL)."""
+    lib_dir = Path(torch.__file__).parent / "lib"
+    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
+        if (lib_dir / name).exists():
+            try:
+                fn = ctypes.CDLL(str(lib_dir / name)).MKL_Set_Num_Threads_Local
+            except (OSError, AttributeError):
+                return None
+            fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
+            return fn
+    return None
+
+
+_thread = threading.local()
+
+
+def match_blas_threads() -> None:
+    """Let MKL run as many threads in the calling thread as torch's intra-op setting says.
+
+    torch sets MKL's thread count thread-locally, in the thread that calls ``torch.set_num_threads``;
+    in any other thread (a planner worker, the service's control thread) MKL runs one thread per
+    core under each GEMM, so two single-threaded workers ran four on two cores (measured: the GEMM on
+    two such threads 5-10 % slower than with one MKL thread each). Cheap after its first call per thread.
+    """
+    n = torch.get_num_threads()
+    if getattr(_thread, "blas_threads", None) != n:
+        if (fn := _mkl_set_local()) is not None:
+            fn(n)
+        _thread.blas_threads = n
 
 
 def _reference_rollout(t, layers, s0, u, dims):

@@ -545,6 +545,9 @@ class LearnerService:
         self._last_capture_ns = max(self._last_capture_ns, int(capture_ns))
 
     def _train_loop(self) -> None:
+        from services.learner.rollout_kernels import match_blas_threads
+
+        match_blas_threads()  # MKL in this thread with torch's thread count, not one per core
         debt = 0
         every = self.run_cfg.learner.checkpoint_every_steps
         cap = self.cfg.learner_service.max_update_debt
