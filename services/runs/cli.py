@@ -244,7 +244,9 @@ def register(app: typer.Typer) -> None:
             "all", help="comma-separated cells (center-mppi, arbitrary-sac, fault-cut-maxdiff, "
             "nocurriculum-maxdiff, ...) or sets: all, table3, center, arbitrary, faults, ablation"),
         configs: str = typer.Option(
-            "recommended", help="paper | recommended, comma-separated for both (named, unlike a --config FILE)"),
+            "recommended", help="paper | recommended | a one-setting variant of recommended (rec-k4096, "
+            "rec-updates5, rec-eps-add, rec-no-bursts, rec-alpha-score), comma-separated, or the sets both, "
+            "variants (named, unlike a --config FILE)"),
         seeds: str = typer.Option("0-4", help="seeds, e.g. 0-4 or 0,2 (the paper: five per cell)"),
         jobs: int = typer.Option(1, help="runs at the same time, each its own process"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda | cuda:N for every run"),
@@ -276,7 +278,7 @@ def register(app: typer.Typer) -> None:
         from shared.config import PRESETS, ConfigError, load_config
 
         try:
-            configs = rp.parse_names(configs, list(rp.CONFIGS), "configuration")
+            configs = rp.parse_names(configs, list(rp.CONFIGS), "configuration", rp.CONFIG_SETS)
             names = rp.parse_names(cells, list(rp.CELLS), "cell", rp.CELL_SETS)
             runs = rp.plan_runs(configs, names, rp.parse_seeds(seeds), steps=steps, steps_scale=steps_scale)
             if jobs < 1:
@@ -290,7 +292,7 @@ def register(app: typer.Typer) -> None:
             sets = parse_sets(set_)
             for c in configs:  # a bad --set fails here once, not in every run
                 for task in {rp.CELLS[n].task for n in names}:
-                    load_config(rp.CONFIGS[c][task], None, sets)
+                    load_config(rp.CONFIGS[c][task], None, {**rp.config_sets(c), **sets})
             opts = rp.Options(samples=samples, horizon=horizon, eval_steps=eval_steps, device=device,
                               threads=threads if threads is not None else (1 if jobs > 1 else None), sets=sets)
             keep_dir = None if no_keep else (keep if keep is not None else results.results_dir() / "runs" / record)

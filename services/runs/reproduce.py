@@ -31,7 +31,25 @@ CONFIGS: dict[str, dict[str, str]] = {
     # the project's recommended settings, sized for a small CPU (the default presets)
     "recommended": {"center": "center", "arbitrary": "arbitrary"},
 }
+#: one-setting variants of "recommended", each with one of the five settings "paper" differs in
+#: (the paper preset's own, which a test checks): where the two configurations' outcomes differ,
+#: the variant whose outcome is paper's names the setting that makes the difference
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "rec-k4096": ("K = 4096", {"learner.samples": 4096}),
+    "rec-updates5": ("5 model updates per step", {"learner.updates_per_step": 5}),
+    "rec-eps-add": ("Eq. 4's ε added", {"reward.eps_mode": "add"}),
+    "rec-no-bursts": ("no bursts of random tilt", {"task.burst_every_steps": 0}),
+    "rec-alpha-score": ("MaxDiff's α in score units", {"learner.alpha_units": "score"}),
+}
+CONFIGS.update({name: CONFIGS["recommended"] for name in VARIANTS})
+#: named sets of configurations for ``--configs``
+CONFIG_SETS: dict[str, tuple[str, ...]] = {"both": ("paper", "recommended"), "variants": tuple(VARIANTS)}
 DEFAULT_CONFIG = "recommended"
+
+
+def config_sets(config: str) -> dict[str, Any]:
+    """The overrides a configuration puts on its preset (a variant's one setting; none for the others)."""
+    return dict(VARIANTS[config][1]) if config in VARIANTS else {}
 #: the paper's seed count per cell ("five different seeds of each algorithm")
 PAPER_SEEDS = 5
 ALGO_NAMES = {"mppi": "NN-MPPI", "maxdiff": "MaxDiff", "sac": "SAC", "pd": "PID"}
@@ -298,7 +316,7 @@ def train_args(run: Run, run_dir: Path, state: str, opts: Options) -> list[str]:
         for flag, v in (("--samples", opts.samples), ("--horizon", opts.horizon)):
             if v is not None:
                 args += [flag, str(v)]
-        for key, v in {**opts.sets, **run.cell.sets}.items():
+        for key, v in {**config_sets(run.config), **opts.sets, **run.cell.sets}.items():
             args += ["--set", f"{key}={_toml_value(v)}"]
     for flag, v in (("--device", opts.device), ("--threads", opts.threads), ("--eval-steps", opts.eval_steps)):
         if v is not None:
@@ -491,6 +509,33 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
                     ["seeds", "Seeds"], ["verdict", "Verdict"]],
         "rows": finding_rows,
     }
+    setting_rows = []
+    by_claim = {(f["config"], f["claim"]): f for f in findings}
+    for claim in CLAIMS:
+        rec, pap = by_claim.get(("recommended", claim.key)), by_claim.get(("paper", claim.key))
+        variants = [v for v in VARIANTS if (v, claim.key) in by_claim]
+        if rec is None or not variants:
+            continue
+        differ = pap is not None and pap["verdict"] != rec["verdict"]
+        unit = "MSE" if claim.metric == "mse_m2" else "error"
+        for config, setting in (("recommended", "none (recommended)"), ("paper", "all five (paper)"),
+                                *((v, VARIANTS[v][0]) for v in variants)):
+            f = by_claim.get((config, claim.key))
+            if f is None:
+                continue
+            like = "—"
+            if config in VARIANTS and differ:
+                like = {pap["verdict"]: "paper's", rec["verdict"]: "recommended's"}.get(f["verdict"], "neither")
+            setting_rows.append({"claim": claim.text, "setting": setting, "ours": _ours_text(f, claim.metric, unit),
+                                 "seeds": f"{f['n_better']} / {f['n_worse']}", "verdict": f["verdict"], "like": like})
+    settings = {
+        "caption": "One of paper's five settings at a time on recommended (`--configs variants`): where the two "
+                   "configurations' verdicts on a claim differ, a variant whose verdict is paper's names a setting "
+                   "that makes the difference.",
+        "columns": [["claim", "Claim"], ["setting", "Paper's setting"], ["ours", "Here (mean over seeds)"],
+                    ["seeds", "Seeds"], ["verdict", "Verdict"], ["like", "Verdict as"]],
+        "rows": setting_rows,
+    }
     both_rows = []
     if len(configs) > 1:
         for name, cell in CELLS.items():
@@ -524,7 +569,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
             for (c, n), st in sorted(stats.items(), key=lambda kv: (configs.index(kv[0][0]), list(CELLS).index(kv[0][1])))
         ],
     }
-    out = [t for t in (t3, faults, ablation, findings_table, both, cells_table) if t["rows"]]
+    out = [t for t in (t3, faults, ablation, findings_table, both, settings, cells_table) if t["rows"]]
     data = {"cells": {f"{c}/{n}": st for (c, n), st in stats.items()}, "findings": findings,
             "table3": 0 if t3_rows else None}  # the index of Table III among the tables (the headline)
     return out, data

@@ -278,3 +278,62 @@ def test_a_finding_says_higher_when_the_paper_winner_is_behind():
     row = next(r for t in tables for r in t["rows"] if r.get("claim") == "Arbitrary setpoints: MaxDiff ahead of NN-MPPI")
     assert row["ours"] == "3.10e-03 vs 2.05e-03 m² (MSE 51 % higher)"
     assert row["verdict"] == "not reproduced (the opposite)"
+
+
+# -- one setting at a time -------------------------------------------------------------------------
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def test_the_variants_are_the_settings_paper_differs_in_one_at_a_time():
+    import msgspec
+
+    want = {k: v for _, (_, sets) in rp.VARIANTS.items() for k, v in sets.items()}
+    for task in ("center", "arbitrary"):
+        paper = _flat(msgspec.to_builtins(load_config(rp.CONFIGS["paper"][task])))
+        rec = _flat(msgspec.to_builtins(load_config(rp.CONFIGS["recommended"][task])))
+        assert {k: paper[k] for k in paper if paper[k] != rec.get(k) and k != "preset"} == want, task
+    assert all(len(sets) == 1 for _, sets in rp.VARIANTS.values())
+    # each variant is recommended's preset and its one setting, on either task
+    run = rp.plan_runs(["rec-alpha-score"], ["center-maxdiff", "arbitrary-maxdiff"], [1])
+    args = [" ".join(rp.train_args(r, f"/x/{r.cell.name}", "fresh", rp.Options(sets={"task.eval_grid_points": 7})))
+            for r in run]
+    assert "--preset center " in args[0] and "--preset arbitrary " in args[1]
+    assert all('--set learner.alpha_units="score"' in a and "--set task.eval_grid_points=7" in a for a in args)
+    assert rp.parse_names("variants,recommended", list(rp.CONFIGS), "configuration", rp.CONFIG_SETS) == [
+        *rp.VARIANTS, "recommended"]
+
+
+def test_the_variant_whose_verdict_is_papers_is_named():
+    def cell(algo, errs):
+        return [_summary(algo, "center", k, e) for k, e in enumerate(errs)]
+
+    s = {
+        # recommended: MaxDiff ahead; paper: NN-MPPI ahead, as in the paper
+        ("recommended", "center-mppi"): cell("mppi", (0.045, 0.044, 0.046)),
+        ("recommended", "center-maxdiff"): cell("maxdiff", (0.029, 0.028, 0.030)),
+        ("paper", "center-mppi"): cell("mppi", (0.036, 0.035, 0.037)),
+        ("paper", "center-maxdiff"): cell("maxdiff", (0.044, 0.045, 0.043)),
+        # α in score units moves MaxDiff behind; no bursts changes nothing
+        ("rec-alpha-score", "center-mppi"): cell("mppi", (0.045, 0.044, 0.046)),
+        ("rec-alpha-score", "center-maxdiff"): cell("maxdiff", (0.060, 0.058, 0.062)),
+        ("rec-no-bursts", "center-mppi"): cell("mppi", (0.045, 0.044, 0.046)),
+        ("rec-no-bursts", "center-maxdiff"): cell("maxdiff", (0.029, 0.030, 0.028)),
+    }
+    tables, _ = rp.tables(s)
+    t = next(t for t in tables if t["caption"].startswith("One of paper's five settings"))
+    rows = [(r["setting"], r["verdict"], r["like"]) for r in t["rows"] if r["claim"].startswith("Centre task: NN-MPPI")]
+    assert rows == [
+        ("none (recommended)", "not reproduced (the opposite)", "—"),
+        ("all five (paper)", "reproduced", "—"),
+        ("no bursts of random tilt", "not reproduced (the opposite)", "recommended's"),
+        ("MaxDiff's α in score units", "reproduced", "paper's"),
+    ]
+    assert "Paper's setting" in results.render_page([{"id": "r", "title": "R", "commands": ["c"], "commit": "0" * 40,
+                                                      "machine": "m", "date": "d", "tables": tables}])
