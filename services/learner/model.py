@@ -429,7 +429,8 @@ class RolloutEngine:
                 buf = self._buffers(worker, rows, net.hidden)
                 if net.precision == "bf16":
                     kernel = self._rollout_rows_bf16
-                elif self.kernel() != "torch":
+                elif self.kernel() != "torch" and all(
+                        x.dtype == torch.float32 for x in (u_t, net.t["wv0"], *(() if states is None else (states,)))):
                     kernel = functools.partial(self._rollout_rows_fused, self.kernels)
                 else:
                     kernel = self._rollout_rows

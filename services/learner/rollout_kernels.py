@@ -139,32 +139,33 @@ def _bind(path: Path) -> ctypes.CDLL:
     return lib
 
 
-def _torch_sgemm() -> tuple[int | None, str]:
-    """The address of the Fortran ``sgemm_`` in torch's CPU library (MKL, linked in), or why not."""
+def _torch_symbol(name: str):
+    """A function torch's CPU library exports (MKL is linked into it), or None."""
     lib_dir = Path(torch.__file__).parent / "lib"
-    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
-        if (lib_dir / name).exists():
+    for lib in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
+        if (lib_dir / lib).exists():
             try:
-                fn = ctypes.CDLL(str(lib_dir / name)).sgemm_
+                return getattr(ctypes.CDLL(str(lib_dir / lib)), name)
             except (OSError, AttributeError):
-                break
-            return ctypes.cast(fn, ctypes.c_void_p).value, ""
-    return None, "torch's CPU library exports no sgemm_ (a torch built without MKL)"
+                return None
+    return None
+
+
+def _torch_sgemm() -> tuple[int | None, str]:
+    """The address of the Fortran ``sgemm_`` in torch's CPU library, or why not."""
+    fn = _torch_symbol("sgemm_")
+    if fn is None:
+        return None, "torch's CPU library exports no sgemm_ (a torch built without MKL)"
+    return ctypes.cast(fn, ctypes.c_void_p).value, ""
 
 
 @functools.cache
 def _mkl_set_local() -> Callable[[int], int] | None:
     """MKL's ``MKL_Set_Num_Threads_Local`` in torch's CPU library, or None (a torch without MKL)."""
-    lib_dir = Path(torch.__file__).parent / "lib"
-    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
-        if (lib_dir / name).exists():
-            try:
-                fn = ctypes.CDLL(str(lib_dir / name)).MKL_Set_Num_Threads_Local
-            except (OSError, AttributeError):
-                return None
-            fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
-            return fn
-    return None
+    fn = _torch_symbol("MKL_Set_Num_Threads_Local")
+    if fn is not None:
+        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
+    return fn
 
 
 _thread = threading.local()
