@@ -220,11 +220,12 @@ def test_sdk_sync_write_goals_and_sync_read_positions(sdk):
     sr = GroupSyncRead(port, ph, dx.ADDR_PRESENT_CURRENT, 21)  # current .. temperature in one read
     for i in goals:
         sr.addParam(i)
-    deadline = time.monotonic() + 3.0
+    # until every servo is at its goal (a read may catch one a tick short of it: wait on what is asserted)
+    deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline:
         assert sr.txRxPacket() == COMM_SUCCESS
         pos = {i: sr.getData(i, dx.ADDR_PRESENT_POSITION, 4) for i in goals}
-        if all(abs(pos[i] - goals[i]) <= 1 for i in goals):
+        if pos == goals:
             break
         time.sleep(0.02)
     assert pos == goals
