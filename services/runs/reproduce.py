@@ -50,6 +50,8 @@ DEFAULT_CONFIG = "recommended"
 def config_sets(config: str) -> dict[str, Any]:
     """The overrides a configuration puts on its preset (a variant's one setting; none for the others)."""
     return dict(VARIANTS[config][1]) if config in VARIANTS else {}
+
+
 #: the paper's seed count per cell ("five different seeds of each algorithm")
 PAPER_SEEDS = 5
 ALGO_NAMES = {"mppi": "NN-MPPI", "maxdiff": "MaxDiff", "sac": "SAC", "pd": "PID"}
@@ -498,7 +500,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
             cmp = compare(b[claim.metric + "_per_seed"], w[claim.metric + "_per_seed"], claim.near)
             unit = "MSE" if claim.metric == "mse_m2" else "error"
             ours = _ours_text(cmp, claim.metric, unit)
-            findings.append({"config": config, "claim": claim.key, **cmp})
+            findings.append({"config": config, "claim": claim.key, "ours": ours, **cmp})
             finding_rows.append({"config": config, "claim": claim.text, "paper": claim.paper, "ours": ours,
                                  "seeds": f"{cmp['n_better']} / {cmp['n_worse']}", "verdict": cmp["verdict"]})
     findings_table = {
@@ -517,7 +519,6 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
         if rec is None or not variants:
             continue
         differ = pap is not None and pap["verdict"] != rec["verdict"]
-        unit = "MSE" if claim.metric == "mse_m2" else "error"
         for config, setting in (("recommended", "none (recommended)"), ("paper", "all five (paper)"),
                                 *((v, VARIANTS[v][0]) for v in variants)):
             f = by_claim.get((config, claim.key))
@@ -526,7 +527,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
             like = "—"
             if config in VARIANTS and differ:
                 like = {pap["verdict"]: "paper's", rec["verdict"]: "recommended's"}.get(f["verdict"], "neither")
-            setting_rows.append({"claim": claim.text, "setting": setting, "ours": _ours_text(f, claim.metric, unit),
+            setting_rows.append({"claim": claim.text, "setting": setting, "ours": f["ours"],
                                  "seeds": f"{f['n_better']} / {f['n_worse']}", "verdict": f["verdict"], "like": like})
     settings = {
         "caption": "One of paper's five settings at a time on recommended (`--configs variants`): where the two "
