@@ -1,13 +1,16 @@
 """K from the budget: the largest sample count whose plans hold the control period here.
 
 "Holds" means what the learner service needs: with a training thread running
-``agent.update()`` (``updates_per_step`` gradient steps) once per period beside
-the planning thread, the p99 plan time fits ``headroom`` of the period and one
-update fits the period too (training keeps up). Plans run back to back, a harder
-load than the control loop's one per period. Measured on a synthetic agent
-of the run's shapes, precision and compute settings (its buffer holds plausible
-transitions so ``update`` runs), never on the run's own agent, whose state the
-search must not touch.
+``agent.update()`` (``updates_per_step`` gradient steps) once per plan, the p99
+plan time fits ``headroom`` of the period and training keeps up (its backlog
+stays under one update). The schedule is the service's: the control thread
+plans, then hands the training thread its transition, and the update has the
+rest of the period to itself; only an update longer than that slack runs into
+the next plan, and slows it. (The next plan starts as soon as the update is
+done, not at the next period, so the search costs little more than its plans.)
+Measured on a synthetic agent of the run's shapes, precision and compute
+settings (its buffer holds plausible transitions so ``update`` runs), never on
+the run's own agent, whose state the search must not touch.
 
 ``max_realtime_samples`` is the search (powers of two, then bisection);
 ``DeadlineGuard`` is the pure rule that shrinks K when the misses rise, and grows it back when they hold.
@@ -76,16 +79,23 @@ def measure(
         for _ in range(warmup):
             agent.act(obs)
         upd_ms: list[float] = []
+        cond = threading.Condition()
+        pending = [0]  # updates handed to the trainer and not yet done
         stop = threading.Event()
 
         def trainer() -> None:
             match_blas_threads()  # as the learner service's training thread does
-            while not stop.is_set():
+            while True:
+                with cond:
+                    cond.wait_for(lambda: pending[0] > 0 or stop.is_set())
+                    if stop.is_set():
+                        return
                 t0 = time.perf_counter()
                 agent.update()
-                dt = time.perf_counter() - t0
-                upd_ms.append(dt * 1e3)
-                stop.wait(max(0.0, period_s - dt))
+                upd_ms.append((time.perf_counter() - t0) * 1e3)
+                with cond:
+                    pending[0] -= 1
+                    cond.notify_all()
 
         th = threading.Thread(target=trainer, daemon=True) if train else None
         if th is not None:
@@ -99,8 +109,16 @@ def measure(
                 agent.act(obs)
                 ms.append((time.perf_counter() - t0) * 1e3)
                 cpu_ms.append((time.process_time() - c0) * 1e3)
+                if th is not None:
+                    with cond:  # the transition to the trainer; the rest of the period is its own
+                        pending[0] += 1
+                        cond.notify_all()
+                        cond.wait_for(lambda: pending[0] == 0, timeout=max(0.0, t0 + period_s - time.perf_counter()))
         finally:
-            stop.set()
+            with cond:
+                backlog = pending[0]
+                stop.set()
+                cond.notify_all()
             if th is not None:
                 th.join(timeout=30)
         out: dict[str, Any] = {
@@ -114,6 +132,7 @@ def measure(
         if train:
             out["update_ms"] = stats(upd_ms) if upd_ms else None
             out["updates_during_run"] = len(upd_ms)
+            out["update_backlog"] = backlog  # updates still owed when the plans ended
         return out
     finally:
         if agent_obs is None:
@@ -143,13 +162,14 @@ def max_realtime_samples(
         agent.set_samples(k)
         r = measure(lcfg, ccfg, iters=iters, train=True, period_s=1 / rate_hz, agent_obs=(agent, obs))
         upd = r.get("update_ms") or {"median": 0.0}
-        good = r["plan_ms"]["p99"] <= headroom * period_ms and upd["median"] <= period_ms
+        good = r["plan_ms"]["p99"] <= headroom * period_ms and r["update_backlog"] <= 1
         tried.append(
             {
                 "samples": k,
                 "plan_p99_ms": r["plan_ms"]["p99"],
                 "plan_median_ms": r["plan_ms"]["median"],
                 "update_median_ms": upd["median"],
+                "update_backlog": r["update_backlog"],
                 "ok": good,
             }
         )

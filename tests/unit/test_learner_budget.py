@@ -1,9 +1,11 @@
 """K from the budget: the deadline guard, the search the service runs, a budget-sized agent."""
 
+import time
+
 import numpy as np
 import pytest
 
-from services.learner.budget import DeadlineGuard, size_samples
+from services.learner.budget import DeadlineGuard, measure, size_samples
 from services.learner.factory import make_agent
 from services.learner.mbrl import BUDGET_START_SAMPLES
 from shared.config import load_config, replace
@@ -95,3 +97,39 @@ def test_without_a_ceiling_the_guard_only_shrinks():
     g = DeadlineGuard(window=10, max_miss_frac=0.0, shrink=0.5, k_min=64)
     assert [g.tick(True, 512) for _ in range(10)][-1] == 256
     assert all(g.tick(False, 256) is None for _ in range(1000))
+
+
+class _TimedAgent:
+    """An agent whose plan and update take known times and log when they ran."""
+
+    samples, precision = 64, "fp32"
+
+    def __init__(self, plan_s: float, update_s: float):
+        self.plan_s, self.update_s, self.log = plan_s, update_s, []
+
+    def _busy(self, what: str, dur: float) -> None:
+        t0 = time.perf_counter()
+        time.sleep(dur)
+        self.log.append((what, t0, time.perf_counter()))
+
+    def act(self, obs):
+        self._busy("plan", self.plan_s)
+
+    def update(self):
+        self._busy("update", self.update_s)
+
+
+def test_the_search_trains_in_the_slack_after_each_plan_as_the_service_does():
+    cfg = small()
+    # an update that fits the period's slack runs after its plan and is done before the next one
+    agent = _TimedAgent(plan_s=0.01, update_s=0.02)
+    r = measure(cfg.learner, cfg.compute, iters=6, warmup=0, train=True, period_s=0.2, agent_obs=(agent, None))
+    plans = [(a, b) for w, a, b in agent.log if w == "plan"]
+    updates = [(a, b) for w, a, b in agent.log if w == "update"]
+    assert r["updates_during_run"] == len(updates) == 6 and r["update_backlog"] == 0
+    for (p0, p1), (u0, u1), (n0, _) in zip(plans, updates, plans[1:]):
+        assert p1 <= u0 and u1 <= n0  # never beside a plan
+    # updates longer than the period fall behind: the search sees the backlog
+    slow = _TimedAgent(plan_s=0.005, update_s=0.15)
+    r = measure(cfg.learner, cfg.compute, iters=6, warmup=0, train=True, period_s=0.05, agent_obs=(slow, None))
+    assert r["update_backlog"] >= 2
