@@ -116,7 +116,8 @@ def one(variant: list[str], steps: int, warmup: int, timeout_s: float) -> dict:
             "deadline_misses": s1["deadline_misses"] - s0["deadline_misses"],
             "misses_per_1000_steps": round(1000 * (s1["deadline_misses"] - s0["deadline_misses"]) / max(n, 1), 1),
             "plan_ms_p50": round(s1["plan_ms_p50"], 1), "plan_ms_p99": round(s1["plan_ms_p99"], 1),
-            "samples": s1.get("samples"), "precision": s1.get("precision"),
+            # K as sized at the run's start (counting starts after it) and at the end (the deadline guard's)
+            "samples_start": s0.get("samples"), "samples": s1.get("samples"), "precision": s1.get("precision"),
             "cpu_pct": {k: round(100 * (c1[k] - c0[k]) / dt, 1) for k in c1},
         }
 
@@ -153,10 +154,10 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
     names = sorted({n for r in result["runs"] for n in r["cpu_pct"]})
     cols = [["run", "`just up`"], ["load", "Load before (1 min)"], ["steps", "Steps"],
             ["misses", "Deadline misses per 1,000 steps"], ["p50", "Plan p50 (ms)"], ["p99", "Plan p99 (ms)"],
-            ["k", "K at the end"]] + [[n, f"{n} CPU (%)"] for n in names]
+            ["k0", f"K at step {a.warmup}"], ["k", "K at the end"]] + [[n, f"{n} CPU (%)"] for n in names]
     rows = [{"run": r["variant"], "load": r["load_avg_1min_before"], "steps": r["steps"],
              "misses": r["misses_per_1000_steps"], "p50": r["plan_ms_p50"], "p99": r["plan_ms_p99"],
-             "k": r["samples"], **{n: r["cpu_pct"].get(n, "—") for n in names}} for r in result["runs"]]
+             "k0": r.get("samples_start", "—"), "k": r["samples"], **{n: r["cpu_pct"].get(n, "—") for n in names}} for r in result["runs"]]
     setting = (f"`just up` with its defaults on a free port, {a.steps:,} control steps counted after the first "
                f"{a.warmup}, the misses from the supervisor's record of LearnerStats (`learner.jsonl`), "
                f"{a.rounds} round(s) per variant; CPU as % of one core over the counted steps.")

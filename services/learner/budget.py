@@ -240,9 +240,14 @@ class DeadlineGuard:
     """Shrinks K when the control loop misses too many deadlines, and grows it back when they hold
     (pure: the service feeds it ticks).
 
-    Over the last ``window`` acting ticks, more than ``max_miss_frac`` missed → K × ``shrink``
-    (a multiple of 16, at least ``k_min``), then a fresh window, so one bad second costs one step.
-    After ``quiet_windows`` windows in a row without a single miss, K grows by the same factor, up to
+    Over the last ``window`` acting ticks, more than ``max_miss_frac`` of a window missed → a smaller K,
+    then a fresh window, so one bad second costs one step. The guard acts once ``min_ticks`` ticks of a
+    window show that, not only when the window is full: a K sized on a quieter machine than the running
+    stack's misses every other period, and waiting a whole window per step cost hundreds of misses. The
+    new K is ``shrink`` of the old, or less where the window's plans say so: a plan's time is its GEMMs',
+    so K × ``target_ms`` / (the window's p90 plan time) is the K whose plans fit (at most a
+    ``max_cut`` in one step; a multiple of 16, at least ``k_min``).
+    After ``quiet_windows`` windows in a row without a single miss, K grows by ``shrink``'s factor, up to
     ``ceiling`` (the K sized at start): a passing load (a browser starting, a compile) must not cost
     the rest of the run its plan. A growth that the misses undo within one window doubles the quiet
     time the next one waits for, so a machine that cannot hold the larger K pays a few misses ever
@@ -250,25 +255,36 @@ class DeadlineGuard:
     """
 
     def __init__(self, window: int = 200, max_miss_frac: float = 0.01, shrink: float = 0.8, k_min: int = 64,
-                 ceiling: int | None = None, quiet_windows: int = 10):
+                 ceiling: int | None = None, quiet_windows: int = 10, target_ms: float | None = None,
+                 min_ticks: int = 20, max_cut: float = 0.25):
         self.window, self.max_miss_frac, self.shrink, self.k_min = window, max_miss_frac, shrink, k_min
-        self.ceiling = ceiling
+        self.ceiling, self.target_ms, self.max_cut = ceiling, target_ms, max_cut
+        self.min_ticks = min(min_ticks, window)
         self.quiet_ticks = quiet_windows * window  # ticks without a miss before K grows
         self._ticks: deque[bool] = deque(maxlen=window)
+        self._plan_ms: deque[float] = deque(maxlen=window)
         self._since_miss = 0
         self._probation = 0  # ticks left in which a shrink undoes the last growth
 
-    def tick(self, missed: bool, samples: int) -> int | None:
-        """Record one acting tick; a new K when the misses call for a smaller one or have held off, else None."""
+    def tick(self, missed: bool, samples: int, plan_ms: float | None = None) -> int | None:
+        """Record one acting tick (with its plan's time, if it planned); a new K when the misses call for a
+        smaller one or have held off, else None."""
         self._ticks.append(bool(missed))
+        if plan_ms is not None:
+            self._plan_ms.append(float(plan_ms))
         self._since_miss = 0 if missed else self._since_miss + 1
         self._probation = max(0, self._probation - 1)
-        if len(self._ticks) >= self.window and sum(self._ticks) > self.max_miss_frac * self.window:
+        if len(self._ticks) >= self.min_ticks and sum(self._ticks) > self.max_miss_frac * self.window:
+            factor = self.shrink
+            if self.target_ms is not None and len(self._plan_ms) >= self.min_ticks:
+                p90 = float(np.percentile(self._plan_ms, 90))
+                factor = min(factor, max(self.max_cut, self.target_ms / p90))
             self._ticks.clear()
+            self._plan_ms.clear()
             if self._probation > 0:  # the last growth did not hold
                 self.quiet_ticks *= 2
                 self._probation = 0
-            k = max(self.k_min, int(samples * self.shrink) // 16 * 16)
+            k = max(self.k_min, int(samples * factor) // 16 * 16)
             return k if k < samples else None
         if self.ceiling is not None and samples < self.ceiling and self._since_miss >= self.quiet_ticks:
             self._since_miss = 0

@@ -455,9 +455,10 @@ class LearnerService:
         self.run_key = key
         self._snapshot = getattr(agent, "name", "") in MODEL_BASED_ALGOS  # they plan through a weight snapshot
         if self._snapshot and cfg.learner.samples == 0:
-            from services.learner.budget import DeadlineGuard
+            from services.learner.budget import SERVICE_HEADROOM, DeadlineGuard
 
-            self._guard = DeadlineGuard(ceiling=agent.samples)  # the K sized at start is as far as it grows back
+            # the K sized at start is as far as it grows back; a cut aims at the plan time K was sized for
+            self._guard = DeadlineGuard(ceiling=agent.samples, target_ms=SERVICE_HEADROOM * 1e3 / cfg.task.control_hz)
         else:
             self._guard = None
         self.chain = TransitionChain(cfg.reward)
@@ -695,8 +696,9 @@ class LearnerService:
             self._fail_once(f"act: {e}")
             self.chain.cut()
             return
-        if not d.random_tilt:  # the latency figures are the planner's
-            self.stats.add_plan((time.perf_counter() - t0) * 1e3)
+        plan_ms = None if d.random_tilt else (time.perf_counter() - t0) * 1e3
+        if plan_ms is not None:  # the latency figures are the planner's
+            self.stats.add_plan(plan_ms)
         key = self.run_key
         cmd = self.pub_cmd.put(
             s.Command(
@@ -715,7 +717,7 @@ class LearnerService:
         if missed:
             self.stats.deadline_misses += 1
         if self._guard is not None:
-            k = self._guard.tick(missed, self.agent.samples)
+            k = self._guard.tick(missed, self.agent.samples, plan_ms)
             if k is not None:
                 grew = k > self.agent.samples
                 self.agent.set_samples(k)

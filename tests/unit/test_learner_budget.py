@@ -70,10 +70,10 @@ def test_the_search_sizes_k_to_the_period():
     assert hard["samples"] == 16 and not any(t["ok"] for t in hard["tried"])
 
 
-def _first_change(g, missed: bool, samples: int, ticks: int):
+def _first_change(g, missed: bool, samples: int, ticks: int, plan_ms: float | None = None):
     """(tick number from 1, new K) of the first change the guard asks for in ``ticks`` ticks, or None."""
     for i in range(1, ticks + 1):
-        if (k := g.tick(missed, samples)) is not None:
+        if (k := g.tick(missed, samples, plan_ms)) is not None:
             return i, k
     return None
 
@@ -92,6 +92,21 @@ def test_k_grows_back_to_its_start_size_after_a_passing_load_and_backs_off_when_
     assert _first_change(g, True, 512, 10) == (1, 256)
     assert _first_change(g, False, 256, 100) == (40, 512)
 
+
+
+def test_a_k_the_running_stack_cannot_hold_is_cut_to_what_its_plans_say_within_a_few_ticks():
+    # sized at 1024 for 80 ms plans; the running stack makes them 160 ms, every period missed
+    g = DeadlineGuard(window=200, max_miss_frac=0.01, shrink=0.8, k_min=64, target_ms=80.0, min_ticks=20)
+    assert _first_change(g, True, 1024, 200, plan_ms=160.0) == (20, 512)  # after 20 ticks, not a whole window; to the K whose plans take 80 ms
+    # plans just over the target: the usual step, never a cut smaller than shrink's
+    g = DeadlineGuard(window=200, max_miss_frac=0.01, shrink=0.8, target_ms=80.0)
+    assert _first_change(g, True, 1000, 200, plan_ms=90.0) == (20, 800)
+    # one step cuts at most to max_cut of K, however slow the window's plans were
+    g = DeadlineGuard(window=200, max_miss_frac=0.01, target_ms=80.0, max_cut=0.25)
+    assert _first_change(g, True, 1024, 200, plan_ms=1000.0) == (20, 256)
+    # a miss now and then within the budget: no change, whatever the plan times
+    g = DeadlineGuard(window=200, max_miss_frac=0.01, target_ms=80.0)
+    assert all(g.tick(i % 100 == 0, 1024, plan_ms=160.0) is None for i in range(1, 400))
 
 def test_without_a_ceiling_the_guard_only_shrinks():
     g = DeadlineGuard(window=10, max_miss_frac=0.0, shrink=0.5, k_min=64)
@@ -127,7 +142,7 @@ def test_the_search_trains_in_the_slack_after_each_plan_as_the_service_does():
     plans = [(a, b) for w, a, b in agent.log if w == "plan"]
     updates = [(a, b) for w, a, b in agent.log if w == "update"]
     assert r["updates_during_run"] == len(updates) == 6 and r["update_backlog"] == 0
-    for (p0, p1), (u0, u1), (n0, _) in zip(plans, updates, plans[1:]):
+    for (_, p1), (u0, u1), (n0, _) in zip(plans[:-1], updates, plans[1:], strict=False):
         assert p1 <= u0 and u1 <= n0  # never beside a plan
     # updates longer than the period fall behind: the search sees the backlog
     slow = _TimedAgent(plan_s=0.005, update_s=0.15)
