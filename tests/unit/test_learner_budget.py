@@ -93,11 +93,11 @@ def test_k_grows_back_to_its_start_size_after_a_passing_load_and_backs_off_when_
     assert _first_change(g, False, 256, 100) == (40, 512)
 
 
-
 def test_a_k_the_running_stack_cannot_hold_is_cut_to_what_its_plans_say_within_a_few_ticks():
     # sized at 1024 for 80 ms plans; the running stack makes them 160 ms, every period missed
     g = DeadlineGuard(window=200, max_miss_frac=0.01, shrink=0.8, k_min=64, target_ms=80.0, min_ticks=20)
-    assert _first_change(g, True, 1024, 200, plan_ms=160.0) == (20, 512)  # after 20 ticks, not a whole window; to the K whose plans take 80 ms
+    # after 20 ticks, not a whole window; to the K whose plans take 80 ms
+    assert _first_change(g, True, 1024, 200, plan_ms=160.0) == (20, 512)
     # plans just over the target: the usual step, never a cut smaller than shrink's
     g = DeadlineGuard(window=200, max_miss_frac=0.01, shrink=0.8, target_ms=80.0)
     assert _first_change(g, True, 1000, 200, plan_ms=90.0) == (20, 800)
@@ -107,6 +107,7 @@ def test_a_k_the_running_stack_cannot_hold_is_cut_to_what_its_plans_say_within_a
     # a miss now and then within the budget: no change, whatever the plan times
     g = DeadlineGuard(window=200, max_miss_frac=0.01, target_ms=80.0)
     assert all(g.tick(i % 100 == 0, 1024, plan_ms=160.0) is None for i in range(1, 400))
+
 
 def test_without_a_ceiling_the_guard_only_shrinks():
     g = DeadlineGuard(window=10, max_miss_frac=0.0, shrink=0.5, k_min=64)
