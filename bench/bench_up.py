@@ -157,7 +157,7 @@ def record(a, argv: list[str], result: dict, machine_text: str) -> None:
             ["k0", f"K at step {a.warmup}"], ["k", "K at the end"]] + [[n, f"{n} CPU (%)"] for n in names]
     rows = [{"run": r["variant"], "load": r["load_avg_1min_before"], "steps": r["steps"],
              "misses": r["misses_per_1000_steps"], "p50": r["plan_ms_p50"], "p99": r["plan_ms_p99"],
-             "k0": r.get("samples_start", "—"), "k": r["samples"], **{n: r["cpu_pct"].get(n, "—") for n in names}}
+             "k0": r["samples_start"], "k": r["samples"], **{n: r["cpu_pct"].get(n, "—") for n in names}}
             for r in result["runs"]]
     setting = (f"`just up` with its defaults on a free port, {a.steps:,} control steps counted after the first "
                f"{a.warmup}, the misses from the supervisor's record of LearnerStats (`learner.jsonl`), "

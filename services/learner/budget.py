@@ -125,8 +125,9 @@ def measure(
             "samples": agent.samples,
             "precision": agent.precision,
             "plan_ms": stats(ms),
-            # CPU seconds the whole process spent per plan (all threads; with training, its share
-            # too): on a shared machine, cpu_ms / cores estimates the uncontended plan time
+            # CPU seconds the whole process spent per plan (all threads; with training, the part of an
+            # update that ran into the plan too): on a shared machine, cpu_ms / cores estimates the
+            # uncontended plan time
             "process_cpu_ms_per_plan": stats(cpu_ms)["median"],
         }
         if train:
