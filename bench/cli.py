@@ -31,6 +31,9 @@ def planner(
     preset: str = typer.Option(DEFAULT_PRESET, help="config preset (center, arbitrary, paper, paper-arbitrary)"),
     config: Optional[Path] = typer.Option(None, help="TOML config file on top of the preset"),
     set_: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP),
+    cores: Optional[int] = typer.Option(
+        None, help="run on this many of the machine's cores, the training thread too (torch threads and plan "
+        "workers at most as many unless --set): what one run of a --jobs 2 sweep holds on two cores"),
     as_json: bool = typer.Option(False, "--json", help="print the JSON only"),
     record: Optional[str] = typer.Option(
         None, "--record", metavar="NAME", help="also write the figures to docs/results/records/NAME.json"
@@ -47,10 +50,20 @@ def planner(
         fail("--k-min must be >= 1 and <= --k-max")
     if record is not None and not results.valid_id(record):
         fail(f"--record {record!r}: use lower-case letters, digits and '-'")
-    cfg = load(preset, config, set_, extra={"learner.algo": algo, "learner.horizon": horizon})
-    from bench import planner as planbench
+    machine_text = results.machine() if record else ""  # the whole machine's cores, before --cores pins
+    extra = {"learner.algo": algo, "learner.horizon": horizon}
+    cfg = load(preset, config, set_, extra=extra)
+    if cores is not None:
+        from bench.procstat import pin_cores
 
-    machine_text = results.machine() if record else ""
+        try:
+            pinned = pin_cores(cores)
+        except ValueError as e:
+            fail(str(e))
+        told = {item.partition("=")[0].strip() for item in set_ or []}
+        fit = {"compute.threads": cores, "compute.plan_workers": min(cfg.compute.plan_workers, cores)}
+        cfg = load(preset, config, set_, extra={**extra, **{k: v for k, v in fit.items() if k not in told}})
+    from bench import planner as planbench
 
     try:
         out = planbench.run(
@@ -67,6 +80,8 @@ def planner(
         )
     except ValueError as e:
         fail(str(e))
+    if cores is not None:
+        out["pinned_cores"] = pinned
     if record:
         args = ["--algo", algo, "--samples", str(samples), "--horizon", str(horizon), "--iters", str(iters),
                 "--preset", preset]
@@ -76,6 +91,8 @@ def planner(
             args.append("--no-realtime")
         if not profile:
             args.append("--no-profile")
+        if cores is not None:
+            args += ["--cores", str(cores)]
         if config is not None:
             args += ["--config", str(config)]
         for item in set_ or []:
@@ -158,7 +175,8 @@ def _record(name: str, commands: list[str], out: dict, machine_text: str) -> Non
         tables,
         machine_text=machine_text,
         order=900,
-        setting=f"{out['flop_formula']}; torch {out['torch']}, 1-minute load {out['load_avg_1m_before']} before "
+        setting=("" if "pinned_cores" not in out else f"Pinned to {len(out['pinned_cores'])} of the machine's "
+                 f"cores, the training thread too. ") + f"{out['flop_formula']}; torch {out['torch']}, 1-minute load {out['load_avg_1m_before']} before "
                 f"and {out['load_avg_1m_after']} after.",
     )
 

@@ -1,5 +1,5 @@
 """What the benches read about the processes they start and the machine: CPU seconds from /proc, a free
-TCP port, the CPU's model name."""
+TCP port, the CPU's model name; and pinning a bench to some of the machine's cores."""
 
 from __future__ import annotations
 
@@ -29,6 +29,21 @@ def cpu_model() -> str:
     except OSError:
         pass
     return name + (f" (family {fam}, model {model})" if fam is not None and model is not None else "")
+
+
+def pin_cores(n: int) -> list[int]:
+    """Run this process, every thread it has and will start, on the first ``n`` cores it may use (to
+    measure what part of a machine holds: a sweep's ``--jobs 2`` gives each run about one core)."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if not 1 <= n <= len(allowed):
+        raise ValueError(f"--cores must be 1 to {len(allowed)}, the cores this process may use (got {n})")
+    cores = allowed[:n]
+    for tid in os.listdir("/proc/self/task"):  # threads started before (torch's pool) keep their own mask
+        try:
+            os.sched_setaffinity(int(tid), cores)
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return cores
 
 
 def free_port() -> int:

@@ -42,6 +42,12 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "rec-alpha-score": ("MaxDiff's α in score units", {"learner.alpha_units": "score"}),
 }
 CONFIGS.update({name: CONFIGS["recommended"] for name in VARIANTS})
+#: (configuration, task) → the K its runs plan with on a CPU, in place of the preset's: the paper's
+#: arbitrary runs are 100,000 steps, about 6 h each on one core at K = 4096, so on a CPU they plan
+#: with the largest K one core holds in real time at 15 Hz with Table II's five updates per step
+#: (the record planner-realtime-one-core), as the rig's own CPU would; a GPU (--device cuda) plans
+#: Table II's 4096, and the page's K and Device columns say which ran
+CPU_SAMPLES: dict[tuple[str, str], int] = {("paper", "arbitrary"): 960}
 #: named sets of configurations for ``--configs``
 CONFIG_SETS: dict[str, tuple[str, ...]] = {"both": ("paper", "recommended"), "variants": tuple(VARIANTS)}
 DEFAULT_CONFIG = "recommended"
@@ -304,6 +310,16 @@ def _toml_value(v: Any) -> str:
     return repr(v)
 
 
+def run_samples(run: Run, opts: Options) -> int | None:
+    """The K a new run is told to plan with: the sweep's ``--samples``, else its configuration's K on a
+    CPU (``CPU_SAMPLES``), else none (the preset's)."""
+    if opts.samples is not None or "learner.samples" in opts.sets:
+        return opts.samples
+    if (opts.device or "cpu") != "cpu":
+        return None
+    return CPU_SAMPLES.get((run.config, run.cell.task))
+
+
 def train_args(run: Run, run_dir: Path, state: str, opts: Options) -> list[str]:
     """The ``softstewart train`` arguments of a run in ``state`` (``fresh``/``restart`` or ``resume``)."""
     args = ["train", "--json"]
@@ -315,7 +331,7 @@ def train_args(run: Run, run_dir: Path, state: str, opts: Options) -> list[str]:
                  "--steps", str(run.steps), "--out", str(run_dir)]
         if run.fault_at:
             args += ["--fault-at", str(run.fault_at), "--fault", str(run.cell.fault)]
-        for flag, v in (("--samples", opts.samples), ("--horizon", opts.horizon)):
+        for flag, v in (("--samples", run_samples(run, opts)), ("--horizon", opts.horizon)):
             if v is not None:
                 args += [flag, str(v)]
         for key, v in {**config_sets(run.config), **opts.sets, **run.cell.sets}.items():

@@ -1,6 +1,7 @@
 """The planner benchmark's command and its FLOP count (figures themselves are not asserted: no timed tests)."""
 
 import json
+import os
 
 from typer.testing import CliRunner
 
@@ -96,3 +97,29 @@ def test_bench_planner_bad_input_is_one_clear_line():
     res = CliRunner().invoke(app, ["bench", "planner", "--algo", "sac"])
     assert res.exit_code == 2
     assert "mppi or maxdiff" in res.output
+
+
+def test_bench_planner_on_one_core_runs_every_thread_there_and_says_so():
+    # in a child process: pinning the test process would slow the rest of the suite
+    code = (
+        "import json, os, sys, threading, time\n"
+        "from typer.testing import CliRunner\n"
+        "from services.cli import app\n"
+        "t = threading.Thread(target=time.sleep, args=(30,), daemon=True); t.start()\n"
+        "res = CliRunner().invoke(app, ['bench', 'planner', '--samples', '32', '--horizon', '6', '--iters', '2',"
+        " '--no-realtime', '--no-profile', '--cores', '1', '--json', '--set', 'learner.model_hidden=[16, 16]'])\n"
+        "masks = {tuple(sorted(os.sched_getaffinity(int(tid)))) for tid in os.listdir('/proc/self/task')}\n"
+        "print(json.dumps({'code': res.exit_code, 'out': res.output, 'masks': sorted(masks)}))\n"
+    )
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["code"] == 0, got["out"]
+    out = json.loads(got["out"])
+    first = min(os.sched_getaffinity(0))
+    # the thread started before the bench was pinned too, and torch planned on one thread
+    assert got["masks"] == [[first]] and out["pinned_cores"] == [first] and out["torch_threads"] == 1
+    bad = CliRunner().invoke(app, ["bench", "planner", "--cores", str(len(os.sched_getaffinity(0)) + 1)])
+    assert bad.exit_code == 2 and "--cores must be 1 to" in bad.output

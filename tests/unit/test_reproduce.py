@@ -73,6 +73,30 @@ def test_train_arguments_for_a_new_and_a_resumed_run(tmp_path):
     assert "paper-arbitrary" in rp.train_args(nocur, tmp_path, "fresh", rp.Options())
 
 
+def test_the_papers_arbitrary_runs_plan_with_one_cores_k_on_a_cpu_and_table_twos_on_a_gpu(tmp_path):
+    from services.runs.cli import resolve_config
+
+    def k(config, cell, **opts):
+        args = rp.train_args(rp.plan_runs([config], [cell], [0])[0], tmp_path, "fresh", rp.Options(**opts))
+        rest = args[args.index("--samples") + 1:] if "--samples" in args else []
+        told = int(rest[0]) if rest else None
+        cfg = resolve_config(task=rp.CELLS[cell].task, preset=rp.CONFIGS[config][rp.CELLS[cell].task], algo=None,
+                             steps=None, seed=None, samples=told, horizon=None, device=None, config_file=None)
+        return cfg.learner.samples
+
+    assert k("paper", "arbitrary-mppi") == k("paper", "nocurriculum-maxdiff") == rp.CPU_SAMPLES["paper", "arbitrary"]
+    assert k("paper", "arbitrary-mppi", device="cuda") == 4096  # Table II's, where a GPU plans it
+    assert k("paper", "center-mppi") == k("paper", "fault-cut-maxdiff") == 4096  # affordable on a CPU as written
+    assert k("recommended", "arbitrary-mppi") == 512
+    assert k("paper", "arbitrary-mppi", samples=64) == 64  # the sweep's own K wins, as a --set of it does
+    told = rp.train_args(rp.plan_runs(["paper"], ["arbitrary-mppi"], [0])[0], tmp_path, "fresh",
+                         rp.Options(sets={"learner.samples": 64}))
+    assert "--samples" not in told and "learner.samples=64" in told
+    # a resumed run keeps the K it started with, whatever the sweep's device now
+    assert "--samples" not in rp.train_args(rp.plan_runs(["paper"], ["arbitrary-mppi"], [0])[0], tmp_path, "resume",
+                                            rp.Options())
+
+
 def test_the_ablation_trains_at_the_full_radius_from_step_zero():
     from services.runs.cli import resolve_config
     from services.supervisor.curriculum import Curriculum
