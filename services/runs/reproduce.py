@@ -44,10 +44,10 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
 CONFIGS.update({name: CONFIGS["recommended"] for name in VARIANTS})
 #: (configuration, task) → the K its runs plan with on a CPU, in place of the preset's: the paper's
 #: arbitrary runs are 100,000 steps, about 6 h each on one core at K = 4096, so on a CPU they plan
-#: with the largest K one core holds in real time at 15 Hz with Table II's five updates per step
-#: (the record planner-realtime-one-core), as the rig's own CPU would; a GPU (--device cuda) plans
-#: Table II's 4096, and the page's K and Device columns say which ran
-CPU_SAMPLES: dict[tuple[str, str], int] = {("paper", "arbitrary"): 960}
+#: with a quarter of it, within what one core holds in real time at 15 Hz with Table II's five
+#: updates per step (the record planner-realtime-one-core), as the rig's own CPU would; a GPU
+#: (--device cuda) plans Table II's 4096, and the page's K and Device columns say which ran
+CPU_SAMPLES: dict[tuple[str, str], int] = {("paper", "arbitrary"): 1024}
 #: named sets of configurations for ``--configs``
 CONFIG_SETS: dict[str, tuple[str, ...]] = {"both": ("paper", "recommended"), "variants": tuple(VARIANTS)}
 DEFAULT_CONFIG = "recommended"
