@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared.config import MODEL_BASED_ALGOS
+
 #: the configurations a cell can run under: (configuration, task) → the preset it starts from
 CONFIGS: dict[str, dict[str, str]] = {
     # Table II as written: K = 4096, Eq. 4 with its ε added, no bursts, α in the paper's units
@@ -312,10 +314,10 @@ def _toml_value(v: Any) -> str:
 
 def run_samples(run: Run, opts: Options) -> int | None:
     """The K a new run is told to plan with: the sweep's ``--samples``, else its configuration's K on a
-    CPU (``CPU_SAMPLES``), else none (the preset's)."""
+    CPU (``CPU_SAMPLES``; not for an algorithm that does not plan), else none (the preset's)."""
     if opts.samples is not None or "learner.samples" in opts.sets:
         return opts.samples
-    if (opts.device or "cpu") != "cpu":
+    if (opts.device or "cpu") != "cpu" or run.cell.algo not in MODEL_BASED_ALGOS:
         return None
     return CPU_SAMPLES.get((run.config, run.cell.task))
 

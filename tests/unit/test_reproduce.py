@@ -88,6 +88,8 @@ def test_the_papers_arbitrary_runs_plan_with_one_cores_k_on_a_cpu_and_table_twos
     assert k("paper", "arbitrary-mppi", device="cuda") == 4096  # Table II's, where a GPU plans it
     assert k("paper", "center-mppi") == k("paper", "fault-cut-maxdiff") == 4096  # affordable on a CPU as written
     assert k("recommended", "arbitrary-mppi") == 512
+    sac = rp.train_args(rp.plan_runs(["paper"], ["arbitrary-sac"], [0])[0], tmp_path, "fresh", rp.Options())
+    assert "--samples" not in sac  # SAC plans nothing: its run says no K it did not use
     assert k("paper", "arbitrary-mppi", samples=64) == 64  # the sweep's own K wins, as a --set of it does
     told = rp.train_args(rp.plan_runs(["paper"], ["arbitrary-mppi"], [0])[0], tmp_path, "fresh",
                          rp.Options(sets={"learner.samples": 64}))
