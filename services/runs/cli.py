@@ -244,7 +244,7 @@ def register(app: typer.Typer) -> None:
             "all", help="comma-separated cells (center-mppi, arbitrary-sac, fault-cut-maxdiff, "
             "nocurriculum-maxdiff, ...) or sets: all, table3, center, arbitrary, faults, ablation"),
         configs: str = typer.Option(
-            "recommended", help="paper | recommended | a one-setting variant of recommended (rec-k4096, "
+            "recommended", help="paper | recommended | a one-setting variant of recommended (rec-paper-k, "
             "rec-updates5, rec-eps-add, rec-no-bursts, rec-alpha-score), comma-separated, or the sets both, "
             "variants (named, unlike a --config FILE)"),
         seeds: str = typer.Option("0-4", help="seeds, e.g. 0-4 or 0,2 (the paper: five per cell)"),

@@ -37,7 +37,7 @@ CONFIGS: dict[str, dict[str, str]] = {
 #: (the paper preset's own, which a test checks): where the two configurations' outcomes differ,
 #: the variant whose outcome is paper's names the setting that makes the difference
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "rec-k4096": ("K = 4096", {"learner.samples": 4096}),
+    "rec-paper-k": ("paper's K", {"learner.samples": 4096}),
     "rec-updates5": ("5 model updates per step", {"learner.updates_per_step": 5}),
     "rec-eps-add": ("Eq. 4's ε added", {"reward.eps_mode": "add"}),
     "rec-no-bursts": ("no bursts of random tilt", {"task.burst_every_steps": 0}),
@@ -49,7 +49,7 @@ CONFIGS.update({name: CONFIGS["recommended"] for name in VARIANTS})
 #: with a quarter of it, within what one core holds in real time at 15 Hz with Table II's five
 #: updates per step (the record planner-realtime-one-core), as the rig's own CPU would; a GPU
 #: (--device cuda) plans Table II's 4096, and the page's K and Device columns say which ran
-CPU_SAMPLES: dict[tuple[str, str], int] = {("paper", "arbitrary"): 1024}
+CPU_SAMPLES: dict[tuple[str, str], int] = {("paper", "arbitrary"): 1024, ("rec-paper-k", "arbitrary"): 1024}
 #: named sets of configurations for ``--configs``
 CONFIG_SETS: dict[str, tuple[str, ...]] = {"both": ("paper", "recommended"), "variants": tuple(VARIANTS)}
 DEFAULT_CONFIG = "recommended"
@@ -333,10 +333,14 @@ def train_args(run: Run, run_dir: Path, state: str, opts: Options) -> list[str]:
                  "--steps", str(run.steps), "--out", str(run_dir)]
         if run.fault_at:
             args += ["--fault-at", str(run.fault_at), "--fault", str(run.cell.fault)]
-        for flag, v in (("--samples", run_samples(run, opts)), ("--horizon", opts.horizon)):
+        samples = run_samples(run, opts)
+        sets = {**config_sets(run.config), **opts.sets, **run.cell.sets}
+        if samples is not None:  # the sweep's or the CPU's K, over a variant's
+            sets.pop("learner.samples", None)
+        for flag, v in (("--samples", samples), ("--horizon", opts.horizon)):
             if v is not None:
                 args += [flag, str(v)]
-        for key, v in {**config_sets(run.config), **opts.sets, **run.cell.sets}.items():
+        for key, v in sets.items():
             args += ["--set", f"{key}={_toml_value(v)}"]
     for flag, v in (("--device", opts.device), ("--threads", opts.threads), ("--eval-steps", opts.eval_steps)):
         if v is not None:

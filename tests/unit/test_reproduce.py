@@ -78,16 +78,20 @@ def test_the_papers_arbitrary_runs_plan_with_one_cores_k_on_a_cpu_and_table_twos
 
     def k(config, cell, **opts):
         args = rp.train_args(rp.plan_runs([config], [cell], [0])[0], tmp_path, "fresh", rp.Options(**opts))
-        rest = args[args.index("--samples") + 1:] if "--samples" in args else []
-        told = int(rest[0]) if rest else None
+        told = int(args[args.index("--samples") + 1]) if "--samples" in args else None
+        sets = dict(a.split("=", 1) for a, flag in zip(args[1:], args[:-1], strict=True) if flag == "--set")
         cfg = resolve_config(task=rp.CELLS[cell].task, preset=rp.CONFIGS[config][rp.CELLS[cell].task], algo=None,
-                             steps=None, seed=None, samples=told, horizon=None, device=None, config_file=None)
+                             steps=None, seed=None, samples=told, horizon=None, device=None, config_file=None,
+                             sets={key: int(v) for key, v in sets.items() if key == "learner.samples"})
         return cfg.learner.samples
 
     assert k("paper", "arbitrary-mppi") == k("paper", "nocurriculum-maxdiff") == rp.CPU_SAMPLES["paper", "arbitrary"]
     assert k("paper", "arbitrary-mppi", device="cuda") == 4096  # Table II's, where a GPU plans it
     assert k("paper", "center-mppi") == k("paper", "fault-cut-maxdiff") == 4096  # affordable on a CPU as written
     assert k("recommended", "arbitrary-mppi") == 512
+    # the variant with paper's K plans what paper plans, on a CPU and on a GPU
+    assert k("rec-paper-k", "arbitrary-mppi") == 1024 and k("rec-paper-k", "center-mppi") == 4096
+    assert k("rec-paper-k", "arbitrary-mppi", device="cuda") == 4096
     sac = rp.train_args(rp.plan_runs(["paper"], ["arbitrary-sac"], [0])[0], tmp_path, "fresh", rp.Options())
     assert "--samples" not in sac  # SAC plans nothing: its run says no K it did not use
     assert k("paper", "arbitrary-mppi", samples=64) == 64  # the sweep's own K wins, as a --set of it does
