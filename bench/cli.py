@@ -168,6 +168,8 @@ def _record(name: str, commands: list[str], out: dict, machine_text: str) -> Non
                        "columns": [["rate_hz", "Rate (Hz)"], ["period_ms", "Period (ms)"], ["k_max", "K"],
                                    ["first_failing", "First failing K"]],
                        "rows": [{k: r.get(k) for k in ("rate_hz", "period_ms", "k_max", "first_failing")}]})
+    pinned = (f"Pinned to {len(out['pinned_cores'])} of the machine's cores, the training thread too. "
+              if "pinned_cores" in out else "")
     results.record(
         name,
         f"Planner speed: {out['algo']} K = {out['samples']}, H = {out['horizon']}",
@@ -175,9 +177,8 @@ def _record(name: str, commands: list[str], out: dict, machine_text: str) -> Non
         tables,
         machine_text=machine_text,
         order=900,
-        setting=("" if "pinned_cores" not in out else f"Pinned to {len(out['pinned_cores'])} of the machine's "
-                 f"cores, the training thread too. ") + f"{out['flop_formula']}; torch {out['torch']}, 1-minute load {out['load_avg_1m_before']} before "
-                f"and {out['load_avg_1m_after']} after.",
+        setting=pinned + f"{out['flop_formula']}; torch {out['torch']}, 1-minute load {out['load_avg_1m_before']} "
+                f"before and {out['load_avg_1m_after']} after.",
     )
 
 

@@ -28,7 +28,8 @@ from shared.config import MODEL_BASED_ALGOS
 
 #: the configurations a cell can run under: (configuration, task) → the preset it starts from
 CONFIGS: dict[str, dict[str, str]] = {
-    # Table II as written: K = 4096, Eq. 4 with its ε added, no bursts, α in the paper's units
+    # Table II as written: K = 4096 (on a CPU, the arbitrary task's: CPU_SAMPLES), Eq. 4 with its ε
+    # added, no bursts, α in the paper's units
     "paper": {"center": "paper", "arbitrary": "paper-arbitrary"},
     # the project's recommended settings, sized for a small CPU (the default presets)
     "recommended": {"center": "center", "arbitrary": "arbitrary"},
