@@ -9,8 +9,8 @@ from typing import Optional
 import typer
 
 from bench import results
-from services.cliutil import SET_HELP, fail, load
-from shared.config import DEFAULT_PRESET, MODEL_BASED_ALGOS
+from services.cliutil import SET_HELP, fail, load, parse_sets
+from shared.config import DEFAULT_PRESET, MODEL_BASED_ALGOS, replace
 
 bench_app = typer.Typer(help="Benchmarks that print JSON figures.", no_args_is_help=True)
 
@@ -51,8 +51,7 @@ def planner(
     if record is not None and not results.valid_id(record):
         fail(f"--record {record!r}: use lower-case letters, digits and '-'")
     machine_text = results.machine() if record else ""  # the whole machine's cores, before --cores pins
-    extra = {"learner.algo": algo, "learner.horizon": horizon}
-    cfg = load(preset, config, set_, extra=extra)
+    cfg = load(preset, config, set_, extra={"learner.algo": algo, "learner.horizon": horizon})
     if cores is not None:
         from bench.procstat import pin_cores
 
@@ -60,9 +59,8 @@ def planner(
             pinned = pin_cores(cores)
         except ValueError as e:
             fail(str(e))
-        told = {item.partition("=")[0].strip() for item in set_ or []}
         fit = {"compute.threads": cores, "compute.plan_workers": min(cfg.compute.plan_workers, cores)}
-        cfg = load(preset, config, set_, extra={**extra, **{k: v for k, v in fit.items() if k not in told}})
+        cfg = replace(cfg, **{k: v for k, v in fit.items() if k not in parse_sets(set_)})
     from bench import planner as planbench
 
     try:

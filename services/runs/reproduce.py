@@ -50,7 +50,13 @@ CONFIGS.update({name: CONFIGS["recommended"] for name in VARIANTS})
 #: with a quarter of it, within what one core holds in real time at 15 Hz with Table II's five
 #: updates per step (the record planner-realtime-one-core), as the rig's own CPU would; a GPU
 #: (--device cuda) plans Table II's 4096, and the page's K and Device columns say which ran
-CPU_SAMPLES: dict[tuple[str, str], int] = {("paper", "arbitrary"): 1024, ("rec-paper-k", "arbitrary"): 1024}
+PAPER_CPU_SAMPLES = 1024
+CPU_SAMPLES: dict[tuple[str, str], int] = {(c, "arbitrary"): PAPER_CPU_SAMPLES for c in ("paper", "rec-paper-k")}
+
+
+def cpu_samples_text(config: str) -> str:
+    """Where ``config``'s runs plan with another K on a CPU, for the page ("" where nowhere)."""
+    return "".join(f", its {task} cells at K = {k} on a CPU" for (c, task), k in CPU_SAMPLES.items() if c == config)
 #: named sets of configurations for ``--configs``
 CONFIG_SETS: dict[str, tuple[str, ...]] = {"both": ("paper", "recommended"), "variants": tuple(VARIANTS)}
 DEFAULT_CONFIG = "recommended"

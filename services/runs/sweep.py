@@ -520,9 +520,7 @@ def _setting(sums: dict[tuple[str, str], list[dict]], configs: list[str]) -> str
         ev = runs[0]["eval"]
         evals.setdefault(rp.CELLS[name].task, (ev["protocol"], ev["n_segments"], ev["steps_per_setpoint"]))
     parts = [f"{task}: {proto}, {n} setpoints × {steps} steps" for task, (proto, n, steps) in sorted(evals.items())]
-    presets = "; ".join(f"`{c}`: presets {', '.join(sorted(set(rp.CONFIGS[c].values())))}"
-                        + "".join(f", its {task} cells at K = {k} on a CPU" for (cc, task), k in rp.CPU_SAMPLES.items()
-                                  if cc == c)
+    presets = "; ".join(f"`{c}`: presets {', '.join(sorted(set(rp.CONFIGS[c].values())))}{rp.cpu_samples_text(c)}"
                         for c in configs)
     return (
         "The paper's experiments on the simulated rig (its default plant), each run an ordinary "
