@@ -8,6 +8,8 @@ beside the log) while it lives. What a run needs is read from its
 own directory every time (``reproduce.run_state``): a finished run is skipped,
 a killed one resumes from its checkpoint (``train --resume``), so a sweep
 stopped at any moment continues where it was by running the same command.
+Every ``PROGRESS_EVERY_S`` it says where each running run is (``progress_text``: the step its
+metrics log reached, and the rate this process trained at).
 On SIGINT/SIGTERM the sweep sends each running ``train`` one SIGTERM (it
 checkpoints and exits) and waits for it. ``SWEEP/sweep.json`` keeps the
 settings every run was started with; a continued sweep must keep them.
@@ -59,6 +61,9 @@ SWEEP_FILE = "sweep.json"
 #: how often a running run's newest checkpoint is parked in KEEP: a session cut off without warning
 #: loses at most this much of each run once the parked copies are committed
 PARK_EVERY_S = 600.0
+#: how often the sweep says where each running run is: a 100,000-step run takes hours, and its log
+#: is the trainer's, not the sweep's
+PROGRESS_EVERY_S = 600.0
 
 
 def inspect(run: rp.Run, sweep: Path) -> str:
@@ -159,9 +164,11 @@ def copy_notes(src: Path, dest: Path, run: rp.Run) -> None:
 class _Child:
     """One ``train`` subprocess, in its own session, stopped by its own handle; it holds its run's lock."""
 
-    def __init__(self, run: rp.Run, args: list[str], log_path: Path, lock_fd: int, env: dict | None = None):
+    def __init__(self, run: rp.Run, args: list[str], log_path: Path, lock_fd: int, env: dict | None = None,
+                 from_step: int = 0):
         self.run = run
         self.t0 = time.monotonic()
+        self.from_step = from_step  # where this process starts training: its rate is from there
         self.lock_fd = lock_fd
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self.log = open(log_path, "ab")  # noqa: SIM115 - closed in close()
@@ -206,6 +213,39 @@ class _Child:
         return " | ".join([x for x in text.splitlines() if x.strip()][-n:])
 
 
+def trained_to(run_dir: Path) -> int | None:
+    """The last step ``run_dir``'s metrics.jsonl holds (read from its end; a line being written is
+    skipped), or None before its first."""
+    try:
+        with open(Path(run_dir) / rundir.METRICS, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 8192))
+            tail = f.read()
+    except OSError:
+        return None
+    for line in reversed(tail.splitlines()):
+        try:
+            step = json.loads(line).get("step")
+        except (ValueError, AttributeError):
+            continue
+        if isinstance(step, int):
+            return step
+    return None
+
+
+def progress_text(key: str, step: int | None, total: int, gained: int, secs: float) -> str:
+    """Where a running run is: its step of ``total``, and, from the ``gained`` steps this process
+    trained in ``secs``, its rate and the training time left."""
+    if step is None:
+        return f"{key}: starting"
+    if step + 1 >= total:
+        return f"{key}: trained ({total:,} steps); evaluating"
+    text = f"{key}: step {step + 1:,} of {total:,} ({100 * (step + 1) / total:.0f} %)"
+    if gained > 0 and secs > 0:
+        per_min = 60 * gained / secs
+        text += f", {per_min:,.0f} steps/min, about {(total - step - 1) / per_min:,.0f} min of training left"
+    return text
+
+
 @dataclass
 class Outcome:
     done: list[rp.Run] = field(default_factory=list)
@@ -218,7 +258,8 @@ class Sweep:
 
     def __init__(self, sweep: Path, runs: list[rp.Run], opts: rp.Options, jobs: int = 1,
                  stream: TextIO | None = sys.stderr, stop_timeout_s: float = 120.0, poll_s: float = 0.5,
-                 keep: Path | None = None, park_every_s: float = PARK_EVERY_S):
+                 keep: Path | None = None, park_every_s: float = PARK_EVERY_S,
+                 progress_every_s: float = PROGRESS_EVERY_S):
         if jobs < 1:
             raise rp.ReproduceError("--jobs must be >= 1")
         self.sweep = Path(sweep)
@@ -230,6 +271,7 @@ class Sweep:
         self.poll_s = poll_s
         self.keep = None if keep is None else Path(keep)
         self.park_every_s = park_every_s
+        self.progress_every_s = progress_every_s
         self._stop = threading.Event()
 
     def say(self, text: str) -> None:
@@ -341,6 +383,11 @@ class Sweep:
         steps = {r.key: kp.parked_step(r.dir(self.keep), r.steps) for r in runs} if self.keep is not None else {}
         return {k: n for k, n in steps.items() if n is not None}
 
+    def progress(self, child: _Child) -> str:
+        step = trained_to(child.run.dir(self.sweep))
+        gained = 0 if step is None else step + 1 - child.from_step
+        return progress_text(child.run.key, step, child.run.steps, gained, time.monotonic() - child.t0)
+
     def request_stop(self, *_):
         self._stop.set()
 
@@ -383,6 +430,7 @@ class Sweep:
         total = len(todo)
         started = 0
         next_park = time.monotonic() + self.park_every_s
+        next_progress = time.monotonic() + self.progress_every_s
         try:
             while (todo or running) and not self._stop.is_set():
                 while todo and len(running) < self.jobs and not self._stop.is_set():
@@ -392,21 +440,23 @@ class Sweep:
                         res.failed.append((run, "a train of an earlier sweep is still running it"))
                         continue
                     try:
-                        how = "new"
+                        how, from_step = "new", 0
                         if state == "restart":  # died before its first checkpoint: nothing in it to keep
                             shutil.rmtree(run.dir(self.sweep))
                         run.dir(self.sweep).parent.mkdir(parents=True, exist_ok=True)
                         if state == "parked":
-                            how = f"resume from step {self.unpark(run)}, parked by an earlier session"
+                            from_step = self.unpark(run)
+                            how = f"resume from step {from_step}, parked by an earlier session"
                         elif state == "resume":
-                            how = "resume"
+                            from_step = kp.checkpoint_step(run.dir(self.sweep)) or 0
+                            how = f"resume from step {from_step}"
                     except OSError:
                         os.close(fd)
                         raise
                     note_start(self.sweep, run, commit, machine)
                     started += 1
                     self.say(f"{started}/{total} start {run.key} ({how}, {run.steps} steps)")
-                    running.append(_Child(run, args, self.log_path(run), fd))
+                    running.append(_Child(run, args, self.log_path(run), fd, from_step=from_step))
                 for child in list(running):
                     rc = child.poll()
                     if rc is None:
@@ -430,6 +480,10 @@ class Sweep:
                     for child in running:
                         self.park(child.run)
                     next_park = time.monotonic() + self.park_every_s
+                if running and time.monotonic() >= next_progress:
+                    for child in running:
+                        self.say(self.progress(child))
+                    next_progress = time.monotonic() + self.progress_every_s
                 if running or todo:
                     self._stop.wait(self.poll_s)
         finally:

@@ -283,6 +283,27 @@ def test_a_run_that_a_train_is_running_now_is_not_started_again(tmp_path):
     assert [state for _, state, _ in sweep.plan()] == ["fresh", "fresh"]
 
 
+def test_a_running_run_says_its_step_rate_and_time_left_from_its_log(tmp_path):
+    import time
+    from types import SimpleNamespace
+
+    run = rp.plan_runs(["paper"], ["arbitrary-mppi"], [0], steps=100_000)[0]
+    sweep = sw.Sweep(tmp_path, [run], rp.Options(), stream=None)
+    d = run.dir(tmp_path)
+    d.mkdir(parents=True)
+    # resumed at step 40,000 ten minutes ago; 8,700 steps since, and a line half written
+    child = SimpleNamespace(run=run, from_step=40_000, t0=time.monotonic() - 600)
+    assert sweep.progress(child) == "paper/arbitrary-mppi/s0: starting"
+    rows = "".join(f'{{"step":{k},"reward":-1.0}}\n' for k in range(40_000, 48_700))
+    (d / rundir.METRICS).write_text(rows + '{"step":48700,"rew')
+    assert sw.trained_to(d) == 48_699
+    text = sweep.progress(child)
+    assert text.startswith("paper/arbitrary-mppi/s0: step 48,700 of 100,000 (49 %), 870 steps/min, about 59 min"), text
+    (d / rundir.METRICS).write_text('{"step":99999,"reward":-1.0}\n')
+    assert sweep.progress(child) == "paper/arbitrary-mppi/s0: trained (100,000 steps); evaluating"
+    assert sw.progress_text("k", 10, 100, 0, 0.0) == "k: step 11 of 100 (11 %)"  # no rate before a step of its own
+
+
 def test_the_two_configurations_are_compared_cell_by_cell():
     s = {
         ("recommended", "center-mppi"): [_summary("mppi", "center", k, e) for k, e in enumerate((0.020, 0.021, 0.019))],
