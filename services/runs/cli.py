@@ -310,11 +310,14 @@ def register(app: typer.Typer) -> None:
         page = [r for r in cover if r in outcome.done or (r not in runs and sweep.finished(r))]
         if page:  # a stopped sweep too: what finished is recorded, the rest noted as not finished
             argv = sys.argv[sys.argv.index("reproduce") + 1:] if "reproduce" in sys.argv else []
+            failed = {r.key for r, _ in outcome.failed}
+            left = [r for r in cover if r not in page and r.key not in failed]
             path = sw.write_results(
                 out, page, list(dict.fromkeys(r.config for r in cover)), record_id=record,
                 commands=sw.cover_command(cover, argv), machine_text=machine_text, headline=headline,
-                failed=outcome.failed, unfinished=len(cover) - len(page) - len(outcome.failed),
+                failed=outcome.failed, unfinished=len(left),
                 parked=sweep.parked([r for r in cover if r not in page]),
+                left=sweep.compute_left(left) if left else None,
             )
             typer.echo(f"recorded {path}; the results page is regenerated")
         if outcome.interrupted:

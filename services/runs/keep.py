@@ -167,11 +167,19 @@ def restore_run(kept: Path, run_dir: Path) -> Path:
 # -- parked runs: an unfinished run's newest checkpoint (I/O) ------------------------------------------
 def checkpoint_step(owner: Path) -> int | None:
     """The step of the newest complete checkpoint in ``owner`` (a run directory or a parked run), or None."""
+    got = checkpoint_progress(owner, wall=False)
+    return None if got is None else got[0]
+
+
+def checkpoint_progress(owner: Path, wall: bool = True) -> tuple[int, float] | None:
+    """The step of the newest complete checkpoint in ``owner`` and the training wall time (s) it took
+    over all its resumes (0 unless ``wall``), or None: no checkpoint, or one without them."""
     ck = rundir.latest_checkpoint(owner)
     if ck is None:
         return None
     try:
-        return int(rundir.open_checkpoint(ck).meta["step"])
+        meta = rundir.open_checkpoint(ck).meta
+        return int(meta["step"]), float(meta["train_wall_s"]) if wall else 0.0
     except (rundir.RunDirError, KeyError, TypeError, ValueError):
         return None
 

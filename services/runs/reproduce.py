@@ -390,6 +390,51 @@ def cell_stats(summaries: Sequence[dict]) -> dict[str, Any]:
     return out
 
 
+def _like(a: Cell, b: Cell) -> bool:
+    """Cells whose steps cost about the same: one task, and both planners or neither."""
+    return a.task == b.task and (a.algo == "sac") == (b.algo == "sac")
+
+
+def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]],
+                 started: dict[str, tuple[int, float]]) -> tuple[float, list[Run]]:
+    """The compute (s) the unfinished ``runs`` still need, and those with no estimate yet.
+
+    A run's training time a step is the first there is of: its own so far (``started``: the step and
+    training wall time of its newest checkpoint, by run key), its cell's finished runs' (``finished``:
+    their summaries, by configuration and cell), its cell's started runs', then the same two of the
+    configuration's like cells (``_like``); its evaluation costs what its cell's finished runs' did,
+    else a like cell's. The figures are the machines' that trained those runs.
+    """
+
+    def cell(key: str) -> tuple[str, str]:
+        config, name, _ = key.split("/")
+        return config, name
+
+    def rate(match) -> float | None:
+        done = [s["train_wall_s"] / s["steps"] for k, ss in finished.items() if match(*k)
+                for s in ss if s.get("train_wall_s") and s.get("steps")]
+        return _mean(done) if done else _mean([w / n for k, (n, w) in started.items() if n > 0 and match(*cell(k))])
+
+    total, unknown = 0.0, []
+    for run in runs:
+        def same(c: str, n: str, run: Run = run) -> bool:
+            return (c, n) == (run.config, run.cell.name)
+
+        def like(c: str, n: str, run: Run = run) -> bool:
+            return c == run.config and n in CELLS and _like(CELLS[n], run.cell)
+
+        step, wall = started.get(run.key, (0, 0.0))
+        per_step = wall / step if step > 0 else rate(same)
+        if per_step is None:
+            per_step = rate(like)
+        if per_step is None:
+            unknown.append(run)
+            continue
+        evals = [[s.get("eval_wall_s") for k, ss in finished.items() if m(*k) for s in ss] for m in (same, like)]
+        total += per_step * max(0, run.steps - step) + (_mean(evals[0]) or _mean(evals[1]) or 0.0)
+    return total, unknown
+
+
 def compare(better: Sequence[float], worse: Sequence[float], near: bool = False) -> dict[str, Any]:
     """Is ``better`` (per-seed figures) lower than ``worse``, beyond the seeds' spread?
 

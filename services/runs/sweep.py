@@ -30,8 +30,8 @@ back and resumes it (``parked`` in ``--dry-run``).
 When the runs are done, or when the sweep was stopped with some done (trained
 now or kept), the results page gets one record (``bench/results.py``: the
 command, the commit, the machine, the tables of ``reproduce.tables``, every
-run's figures; it says how many runs of its command are not finished, and where
-each parked one got to) and the figures of ``services/runs/figures.py`` as PNG
+run's figures; it says how many runs of its command are not finished, where
+each parked one got to, and the compute they need: ``Sweep.compute_left``) and the figures of ``services/runs/figures.py`` as PNG
 files under ``figures/<record>/``. The record covers every finished run of the
 sweep and keep folders (``covering``): earlier commands' cells too, under the
 one command that makes them all.
@@ -388,6 +388,26 @@ class Sweep:
         gained = 0 if step is None else step + 1 - child.from_step
         return progress_text(child.run.key, step, child.run.steps, gained, time.monotonic() - child.t0)
 
+    def compute_left(self, left: list[rp.Run]) -> tuple[float, list[rp.Run]]:
+        """The compute (s) the unfinished runs ``left`` still need (``reproduce.compute_left``), from every
+        run of the sweep and keep folders, of any length: the finished ones' summaries, the others'
+        newest checkpoints (here or parked); and those with no estimate yet."""
+        started: dict[str, tuple[int, float]] = {}
+        finished: dict[tuple[str, str], dict[str, dict]] = {}
+        for base in (self.sweep, self.keep):  # the sweep's own copy of a run first
+            for d in sorted(Path(base).glob("*/*/s*")) if base is not None else []:
+                config, cell, seed = d.parts[-3:]
+                try:
+                    summary = json.loads((d / rundir.SUMMARY).read_text())
+                except (OSError, ValueError):
+                    summary = None
+                if isinstance(summary, dict) and summary.get("eval"):
+                    finished.setdefault((config, cell), {}).setdefault(seed, summary)
+                elif (got := kp.checkpoint_progress(d)) is not None:
+                    key = f"{config}/{cell}/{seed}"
+                    started[key] = max(started.get(key, got), got)
+        return rp.compute_left(left, {k: list(v.values()) for k, v in finished.items()}, started)
+
     def request_stop(self, *_):
         self._stop.set()
 
@@ -422,6 +442,8 @@ class Sweep:
             self.say(f"restored {restored} kept run(s) from {self.keep}; they are not trained again")
         self.say(f"{len(self.runs)} runs in {self.sweep}: {len(res.done)} finished, {len(todo)} to run, "
                  f"{self.jobs} at a time")
+        if todo:
+            self.say(left_text(*self.compute_left([r for r, _, _ in todo]), len(todo)).strip())
         running: list[_Child] = []
         old = {}
         if threading.current_thread() is threading.main_thread():
@@ -598,13 +620,27 @@ def run_rows(sweep: Path, runs: list[rp.Run]) -> list[dict]:
     return rows
 
 
+def left_text(seconds: float, unknown: list[rp.Run], n: int) -> str:
+    """The sentence on the compute ``n`` unfinished runs still need (the page's, the sweep's start's)."""
+    if len(unknown) >= n:
+        return " No estimate yet of the compute they need: nothing like them has trained in these folders."
+    text = (f" They need about {seconds / 3600:,.1f} h of compute more, one run per core (each at its own "
+            "training rate so far, else its cell's or a like cell's, plus their evaluations' time)")
+    if unknown:
+        cells = sorted({f"`{r.config}/{r.cell.name}`" for r in unknown})
+        text += f", not counting {len(unknown)} run(s) of {', '.join(cells)}, like none trained yet"
+    return text + "."
+
+
 def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record_id: str, commands: list[str],
                   machine_text: str, headline: bool = True, failed: list[tuple[rp.Run, str]] | None = None,
-                  unfinished: int = 0, parked: dict[str, int] | None = None) -> Path:
+                  unfinished: int = 0, parked: dict[str, int] | None = None,
+                  left: tuple[float, list[rp.Run]] | None = None) -> Path:
     """The sweep's record and figures in the results folder; returns the record's path.
 
     ``unfinished``: the runs of the page's command that are not done yet (the record says so);
-    ``parked``: the steps those of them parked in the keep folder got to, by run key.
+    ``parked``: the steps those of them parked in the keep folder got to, by run key; ``left``: the
+    compute they still need and those not estimated (``Sweep.compute_left``).
     """
     from bench import results
     from services.runs import figures
@@ -633,7 +669,8 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
         notes.append(f"{unfinished} run(s) of the command below are not finished yet; the tables hold the "
                      f"{len(runs)} that are. The same command continues them" + (
                          ", the parked ones from their checkpoints: " + ", ".join(
-                             f"`{k}` at step {n:,}" for k, n in parked.items()) if parked else "") + ".")
+                             f"`{k}` at step {n:,}" for k, n in parked.items()) if parked else "") + "."
+                     + (left_text(*left, unfinished) if left else ""))
     trained: dict[str, int] = {}
     commits = run_commits(sweep)
     for run in runs:

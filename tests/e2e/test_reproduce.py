@@ -126,6 +126,8 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     step = json.loads((ck / "meta.json").read_text())["step"]
     assert 20 <= step < 200 and step == len(list(read_jsonl(run / "metrics.jsonl")))  # no logged step lost
     assert any(f"`recommended/center-sac/s0` at step {step:,}" in n for n in rec["notes"]), rec["notes"]
+    assert any("They need about" in n and "h of compute more" in n and "not counting" not in n
+               for n in rec["notes"]), rec["notes"]  # the stopped run's own rate estimates it
     assert not (run / "summary.json").exists()
     r = run_cli(*args, "--dry-run", timeout=60, env=env)
     assert r.returncode == 0, r.stderr
@@ -144,6 +146,7 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     r = run_cli(*fresh, timeout=240, env=env)  # the same command continues the run from its checkpoint
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"(resume from step {step}, parked by an earlier session, 200 steps)" in r.stderr
+    assert "They need about" in r.stderr and "h of compute more" in r.stderr  # at the parked run's rate
     run = tmp_path / "fresh" / "recommended" / "center-sac" / "s0"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["resumed_from"] == step and summary["steps"] == 200

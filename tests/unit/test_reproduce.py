@@ -304,6 +304,29 @@ def test_a_running_run_says_its_step_rate_and_time_left_from_its_log(tmp_path):
     assert sw.progress_text("k", 10, 100, 0, 0.0) == "k: step 11 of 100 (11 %)"  # no rate before a step of its own
 
 
+def test_the_compute_left_comes_from_each_runs_own_rate_else_its_cells_else_a_like_cells():
+    runs = {r.key: r for r in rp.plan_runs(["paper"], list(rp.CELLS), [0, 1, 2])}
+    done = {("paper", "center-sac"): [{"steps": 50_000, "train_wall_s": 600.0, "eval_wall_s": 30.0},
+                                      {"steps": 50_000, "train_wall_s": 660.0, "eval_wall_s": 30.0}],
+            ("paper", "center-mppi"): [{"steps": 10_000, "train_wall_s": 2_000.0, "eval_wall_s": 100.0}]}
+    started = {"paper/arbitrary-mppi/s0": (40_000, 2_400.0),  # 0.06 s a step, its own
+               "paper/arbitrary-mppi/s1": (0, 0.0)}  # started, no step yet
+    left = ["paper/arbitrary-mppi/s0", "paper/arbitrary-mppi/s1", "paper/center-sac/s2",
+            "paper/arbitrary-maxdiff/s0", "paper/fault-cut-maxdiff/s0"]
+    secs, unknown = rp.compute_left([runs[k] for k in left], done, started)
+    assert secs == pytest.approx(
+        0.06 * 60_000 + 0.06 * 100_000  # s0's rest, then s1 at s0's rate
+        + 630.0 + 30.0  # its cell's finished runs, training and evaluation
+        + 0.06 * 100_000  # MaxDiff plans like NN-MPPI on the same task (no evaluation timed yet)
+        + 2_000.0 + 100.0)  # a fault run is a centre run
+    assert unknown == []
+    secs, unknown = rp.compute_left([runs["paper/arbitrary-sac/s0"], runs["paper/center-mppi/s1"]], done, {})
+    assert secs == pytest.approx(2_100.0) and [r.key for r in unknown] == ["paper/arbitrary-sac/s0"]
+    text = sw.left_text(3.6 * 3600, unknown, 2)
+    assert "about 3.6 h of compute more" in text and "not counting 1 run(s) of `paper/arbitrary-sac`" in text
+    assert sw.left_text(0.0, unknown, 1).startswith(" No estimate yet")
+
+
 def test_the_two_configurations_are_compared_cell_by_cell():
     s = {
         ("recommended", "center-mppi"): [_summary("mppi", "center", k, e) for k, e in enumerate((0.020, 0.021, 0.019))],
