@@ -298,8 +298,12 @@ def register(app: typer.Typer) -> None:
             keep_dir = None if no_keep else (keep if keep is not None else results.results_dir() / "runs" / record)
             sweep = sw.Sweep(out, runs, opts, jobs=jobs, keep=keep_dir)
             if dry_run:
-                for run, state, args in sweep.plan():
+                plan = sweep.plan()
+                for run, state, args in plan:
                     typer.echo(f"{run.key}\t{state}\t" + ("" if not args else "softstewart " + " ".join(args)))
+                todo = [run for run, state, _ in plan if state not in ("done", "kept")]
+                if todo:
+                    typer.echo(sw.left_text(*sweep.compute_left(todo), len(todo)).strip(), err=True)
                 return
             machine_text = results.machine() + (f"; runs on {device}" if device else "")
             outcome = sweep.run()

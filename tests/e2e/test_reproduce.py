@@ -133,6 +133,7 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     assert r.returncode == 0, r.stderr
     assert f"recommended/center-sac/s0\tresume\tsoftstewart train --json --resume {run} --steps 200" in r.stdout
     assert "recommended/center-mppi/s0\tdone\t" in r.stdout
+    assert "They need about" in r.stderr, r.stderr  # the stopped run's rest, at its own rate
     changed = [a if a != "32" else "64" for a in args]  # --samples 64: not what the sweep started with
     r = run_cli(*changed, "--dry-run", timeout=60, env=env)
     assert r.returncode == 2 and "started with other settings" in r.stderr
