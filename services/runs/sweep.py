@@ -31,8 +31,9 @@ When the runs are done, or when the sweep was stopped with some done (trained
 now or kept), the results page gets one record (``bench/results.py``: the
 command, the commit, the machine, the tables of ``reproduce.tables``, every
 run's figures; it says how many runs of its command are not finished, where
-each parked one got to, and the compute they need: ``Sweep.compute_left``) and the figures of ``services/runs/figures.py`` as PNG
-files under ``figures/<record>/``. The record covers every finished run of the
+each parked one got to, and the compute they need: ``Sweep.compute_left``) and
+the figures of ``services/runs/figures.py`` as PNG files under
+``figures/<record>/``. The record covers every finished run of the
 sweep and keep folders (``covering``): earlier commands' cells too, under the
 one command that makes them all.
 """
