@@ -15,6 +15,10 @@ test *ARGS:
 bench *ARGS:
     for b in bench/bench_*.py; do echo "== $b"; {{venv}}/python "$b" {{ARGS}} || exit 1; done
 
+# the paper's experiments as the results page ran them; run it again to continue (e.g. `just paper --jobs 2 --device cuda`)
+paper *ARGS:
+    {{venv}}/softstewart reproduce --cells all --configs paper,recommended --seeds 0-2 {{ARGS}}
+
 # start the sim rig's services and a default run, Ctrl-C stops all (lab: hw=1 port=/dev/ttyUSB0 camera=opencv:0)
 up *ARGS:
     {{venv}}/python -m services.launcher {{ARGS}}
