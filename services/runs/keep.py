@@ -165,22 +165,30 @@ def restore_run(kept: Path, run_dir: Path) -> Path:
 
 
 # -- parked runs: an unfinished run's newest checkpoint (I/O) ------------------------------------------
+def _checkpoint_meta(owner: Path) -> dict | None:
+    """The metadata of the newest complete checkpoint in ``owner``, or None (none there, or unreadable)."""
+    ck = rundir.latest_checkpoint(owner)
+    try:
+        return None if ck is None else rundir.open_checkpoint(ck).meta
+    except rundir.RunDirError:
+        return None
+
+
 def checkpoint_step(owner: Path) -> int | None:
     """The step of the newest complete checkpoint in ``owner`` (a run directory or a parked run), or None."""
-    got = checkpoint_progress(owner, wall=False)
-    return None if got is None else got[0]
-
-
-def checkpoint_progress(owner: Path, wall: bool = True) -> tuple[int, float] | None:
-    """The step of the newest complete checkpoint in ``owner`` and the training wall time (s) it took
-    over all its resumes (0 unless ``wall``), or None: no checkpoint, or one without them."""
-    ck = rundir.latest_checkpoint(owner)
-    if ck is None:
-        return None
     try:
-        meta = rundir.open_checkpoint(ck).meta
-        return int(meta["step"]), float(meta["train_wall_s"]) if wall else 0.0
-    except (rundir.RunDirError, KeyError, TypeError, ValueError):
+        return int(_checkpoint_meta(owner)["step"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def checkpoint_progress(owner: Path) -> tuple[int, float] | None:
+    """The step of the newest complete checkpoint in ``owner`` and the training wall time (s) it took
+    over all its resumes, or None: no checkpoint, or one without them."""
+    try:
+        meta = _checkpoint_meta(owner)
+        return int(meta["step"]), float(meta["train_wall_s"])
+    except (KeyError, TypeError, ValueError):
         return None
 
 
