@@ -592,7 +592,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
         variants = [v for v in VARIANTS if (v, claim.key) in by_claim]
         if rec is None or not variants:
             continue
-        differ = pap is not None and pap["verdict"] != rec["verdict"]
+        differ = _differ(pap, rec)
         for config, setting in (("recommended", "none (recommended)"), ("paper", "all five (paper)"),
                                 *((v, VARIANTS[v][0]) for v in variants)):
             f = by_claim.get((config, claim.key))
@@ -646,8 +646,61 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
     }
     out = [t for t in (t3, faults, ablation, findings_table, both, settings, cells_table) if t["rows"]]
     data = {"cells": {f"{c}/{n}": st for (c, n), st in stats.items()}, "findings": findings,
+            "differences": difference_notes(findings, {k: st["seeds"] for k, st in stats.items()}),
             "table3": 0 if t3_rows else None}  # the index of Table III among the tables (the headline)
     return out, data
+
+
+def _decided(verdict: str) -> bool:
+    return verdict.startswith(("reproduced", "not reproduced"))
+
+
+def _differ(paper: dict | None, recommended: dict | None) -> bool:
+    """Do the two configurations' findings on a claim reach different verdicts (both decided)?"""
+    return (paper is not None and recommended is not None and _decided(paper["verdict"])
+            and _decided(recommended["verdict"]) and paper["verdict"] != recommended["verdict"])
+
+
+def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequence[int]]) -> list[str]:
+    """For each claim on which ``paper`` and ``recommended`` differ, the page's line on which of paper's
+    settings makes the difference: the variants whose verdict is paper's, with their runs, or the
+    command that runs the variants not decided yet.
+
+    ``seeds``: the seeds that finished, by (configuration, cell).
+    """
+    by = {(f["config"], f["claim"]): f for f in findings}
+    notes = []
+    for claim in CLAIMS:
+        pap, rec = by.get(("paper", claim.key)), by.get(("recommended", claim.key))
+        if not _differ(pap, rec):
+            continue
+        assert pap is not None and rec is not None
+        makers, undecided = [], []
+        for v in VARIANTS:
+            f = by.get((v, claim.key))
+            if f is None or not _decided(f["verdict"]):
+                undecided.append(v)
+            elif f["verdict"] == pap["verdict"]:
+                makers.append(v)
+        text = (f"`paper` and `recommended` differ on \"{claim.text}\" (paper: {pap['verdict']}; "
+                f"recommended: {rec['verdict']}).")
+        if makers:
+            text += " Paper's verdict comes back on recommended with " + "; ".join(
+                f"{VARIANTS[v][0]} alone (`{v}/{claim.better}` seeds {seed_text(seeds[(v, claim.better)])}, "
+                f"`{v}/{claim.worse}` seeds {seed_text(seeds[(v, claim.worse)])})" for v in makers
+            ) + ": the setting that makes the difference."
+        elif not undecided:
+            text += (" None of paper's five settings alone brings paper's verdict back on recommended: they make "
+                     "the difference together.")
+        if undecided:
+            n = max(CELLS[claim.better].min_seeds, CELLS[claim.worse].min_seeds)
+            which = "variants" if len(undecided) == len(VARIANTS) else ",".join(undecided)
+            text += (f" {'The' if not makers else 'Of the others, the'} one-setting variants that would "
+                     f"{'name the setting' if not makers else 'add to it'} are not decided yet "
+                     f"({len(undecided)} of {len(VARIANTS)}): `softstewart reproduce --configs {which} "
+                     f"--cells {claim.better},{claim.worse} --seeds {seed_text(range(n), ',')}`.")
+        notes.append(text)
+    return notes
 
 
 def _pct(x: float | None) -> str:

@@ -358,7 +358,7 @@ class Sweep:
             return
         if step is not None:
             copy_notes(self.sweep, self.keep, run)
-            self.say(f"parked {run.key} at step {step} in {self.keep}")
+            self.say(f"parked {run.key} at step {step:,} in {self.keep}")
 
     def unpark(self, run: rp.Run) -> int:
         """Put the run parked in ``keep`` into the sweep folder (the commits it was trained at too)."""
@@ -469,16 +469,16 @@ class Sweep:
                         run.dir(self.sweep).parent.mkdir(parents=True, exist_ok=True)
                         if state == "parked":
                             from_step = self.unpark(run)
-                            how = f"resume from step {from_step}, parked by an earlier session"
+                            how = f"resume from step {from_step:,}, parked by an earlier session"
                         elif state == "resume":
                             from_step = kp.checkpoint_step(run.dir(self.sweep)) or 0
-                            how = f"resume from step {from_step}"
+                            how = f"resume from step {from_step:,}"
                     except OSError:
                         os.close(fd)
                         raise
                     note_start(self.sweep, run, commit, machine)
                     started += 1
-                    self.say(f"{started}/{total} start {run.key} ({how}, {run.steps} steps)")
+                    self.say(f"{started}/{total} start {run.key} ({how}, {run.steps:,} steps)")
                     running.append(_Child(run, args, self.log_path(run), fd, from_step=from_step))
                 for child in list(running):
                     rc = child.poll()
@@ -664,6 +664,7 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
         if len(ss) < floor:
             notes.append(f"`{config}/{name}`: {len(ss)} seed(s), below the {floor} the experiment needs "
                          f"(the paper: {rp.PAPER_SEEDS}).")
+    notes += data.pop("differences")
     for run, why in failed or []:
         notes.append(f"`{run.key}` failed ({why}); not in the tables.")
     if unfinished:

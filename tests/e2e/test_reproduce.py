@@ -142,11 +142,11 @@ def test_a_stopped_sweep_records_what_finished_keeps_its_runs_checkpoints_and_co
     # (a fresh sweep folder, the committed keep) goes on from it instead of from step 0
     parked = results / "runs" / "reproduce" / "recommended" / "center-sac" / "s0"
     assert latest_checkpoint(parked).name == ck.name and not (parked / "summary.json").exists()
-    assert f"parked recommended/center-sac/s0 at step {step}" in proc.output()
+    assert f"parked recommended/center-sac/s0 at step {step:,}" in proc.output()
     fresh = [a if a != str(sweep) else str(tmp_path / "fresh") for a in args]
     r = run_cli(*fresh, timeout=240, env=env)  # the same command continues the run from its checkpoint
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"(resume from step {step}, parked by an earlier session, 200 steps)" in r.stderr
+    assert f"(resume from step {step:,}, parked by an earlier session, 200 steps)" in r.stderr
     assert "They need about" in r.stderr and "h of compute more" in r.stderr  # at the parked run's rate
     run = tmp_path / "fresh" / "recommended" / "center-sac" / "s0"
     summary = json.loads((run / "summary.json").read_text())

@@ -411,3 +411,46 @@ def test_the_variant_whose_verdict_is_papers_is_named():
     ]
     assert "Paper's setting" in results.render_page([{"id": "r", "title": "R", "commands": ["c"], "commit": "0" * 40,
                                                       "machine": "m", "date": "d", "tables": tables}])
+
+
+def test_where_the_configurations_differ_the_page_says_which_setting_or_how_to_find_it():
+    def cell(algo, errs):
+        return [_summary(algo, "center", k, e) for k, e in enumerate(errs)]
+
+    s = {
+        # paper: NN-MPPI ahead of SAC; recommended: within the spread
+        ("recommended", "center-mppi"): cell("mppi", (0.045, 0.030, 0.060)),
+        ("recommended", "center-sac"): cell("sac", (0.050, 0.090, 0.070)),
+        ("paper", "center-mppi"): cell("mppi", (0.033, 0.032, 0.034)),
+        ("paper", "center-sac"): cell("sac", (0.090, 0.095, 0.085)),
+        # the same verdict on both: no line
+        ("recommended", "center-maxdiff"): cell("maxdiff", (0.045, 0.030, 0.060)),
+        ("paper", "center-maxdiff"): cell("maxdiff", (0.033, 0.050, 0.040)),
+        # one seed on a side is not decided: no line either
+        ("paper", "fault-cut-mppi"): [_summary("mppi", "center", 0, 0.03, settled=0.09, fault="cut")],
+        ("recommended", "fault-cut-mppi"): [_summary("mppi", "center", k, 0.03, settled=0.01, fault="cut")
+                                            for k in range(3)],
+    }
+    _, data = rp.tables(s)
+    (note,) = data["differences"]
+    assert note.startswith('`paper` and `recommended` differ on "Centre task: NN-MPPI ahead of SAC')
+    assert "(paper: reproduced; recommended: not reproduced (within the seeds' spread))" in note
+    assert ("not decided yet (5 of 5): `softstewart reproduce --configs variants --cells center-mppi,center-sac "
+            "--seeds 0-2`") in note
+
+    # the variants ran: no bursts brings paper's verdict back, α in score units does not
+    s[("rec-no-bursts", "center-mppi")] = cell("mppi", (0.030, 0.031, 0.032))
+    s[("rec-no-bursts", "center-sac")] = cell("sac", (0.080, 0.085, 0.090))
+    s[("rec-alpha-score", "center-mppi")] = cell("mppi", (0.045, 0.030, 0.060))
+    s[("rec-alpha-score", "center-sac")] = cell("sac", (0.050, 0.090, 0.070))
+    (note,) = rp.tables(s)[1]["differences"]
+    assert ("with no bursts of random tilt alone (`rec-no-bursts/center-mppi` seeds 0-2, `rec-no-bursts/center-sac` "
+            "seeds 0-2): the setting that makes the difference.") in note
+    assert "not decided yet (3 of 5): `softstewart reproduce --configs rec-paper-k,rec-updates5,rec-eps-add " in note
+
+    for v in ("rec-paper-k", "rec-updates5", "rec-eps-add", "rec-no-bursts"):  # all five: recommended's verdict
+        for c in ("center-mppi", "center-sac"):
+            s[(v, c)] = s[("rec-alpha-score", c)]
+    (note,) = rp.tables(s)[1]["differences"]
+    assert note.endswith("None of paper's five settings alone brings paper's verdict back on recommended: they make "
+                         "the difference together.")
