@@ -45,6 +45,27 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "rec-alpha-score": ("MaxDiff's α in score units", {"learner.alpha_units": "score"}),
 }
 CONFIGS.update({name: CONFIGS["recommended"] for name in VARIANTS})
+#: the algorithms each variant's setting reaches (a test checks that the others act the same with and
+#: without it): a variant's runs of another algorithm would be recommended's own runs over again, so
+#: it trains none, and its findings take recommended's runs in their place
+VARIANT_REACH: dict[str, tuple[str, ...]] = {
+    "rec-paper-k": ("mppi", "maxdiff"),
+    "rec-updates5": ("mppi", "maxdiff"),
+    "rec-eps-add": ("mppi", "maxdiff", "sac"),
+    "rec-no-bursts": ("mppi", "maxdiff", "sac"),
+    "rec-alpha-score": ("maxdiff",),
+}
+
+
+def reaches(config: str, cell: str) -> bool:
+    """Does ``config`` train runs of its own for ``cell`` (every configuration but a variant whose
+    setting does not reach the cell's algorithm)?"""
+    return config not in VARIANTS or CELLS[cell].algo in VARIANT_REACH[config]
+
+
+def runs_of(config: str, cell: str) -> str:
+    """The configuration whose runs of ``cell`` stand for ``config``'s."""
+    return config if reaches(config, cell) else "recommended"
 #: (configuration, task) → the K its runs plan with on a CPU, in place of the preset's: the paper's
 #: arbitrary runs are 100,000 steps, about 6 h each on one core at K = 4096, so on a CPU they plan
 #: with a quarter of it, within what one core holds in real time at 15 Hz with Table II's five
@@ -241,7 +262,8 @@ class Run:
 def plan_runs(configs: Sequence[str], cells: Sequence[str], seeds: Sequence[int], *,
               steps: int | None = None, steps_scale: float = 1.0) -> list[Run]:
     """Every run of the sweep, cell by cell: ``steps`` replaces each cell's length, else ``steps_scale``
-    scales it; a fault stays at the same fraction of the run (Table II: the midpoint)."""
+    scales it; a fault stays at the same fraction of the run (Table II: the midpoint). A variant
+    plans no runs of a cell its setting does not reach (``reaches``)."""
     if steps is not None and steps <= 0:
         raise ReproduceError("--steps must be > 0")
     if not steps_scale > 0:
@@ -258,7 +280,8 @@ def plan_runs(configs: Sequence[str], cells: Sequence[str], seeds: Sequence[int]
                 fault_at = min(max(1, round(n * cell.fault_at / cell.steps)), n - 1)
                 if n < 2:
                     raise ReproduceError(f"{name}: a fault needs a run of at least 2 steps")
-            runs.extend(Run(config, cell, seed, n, fault_at) for seed in seeds)
+            if reaches(config, name):
+                runs.extend(Run(config, cell, seed, n, fault_at) for seed in seeds)
     return runs
 
 
@@ -568,7 +591,10 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
     finding_rows, findings = [], []
     for config in configs:
         for claim in CLAIMS:
-            b, w = stats.get((config, claim.better)), stats.get((config, claim.worse))
+            if not (reaches(config, claim.better) or reaches(config, claim.worse)):
+                continue  # a variant whose setting reaches neither side: recommended's finding over again
+            b = stats.get((runs_of(config, claim.better), claim.better))
+            w = stats.get((runs_of(config, claim.worse), claim.worse))
             if b is None or w is None:
                 continue
             cmp = compare(b[claim.metric + "_per_seed"], w[claim.metric + "_per_seed"], claim.near)
@@ -676,7 +702,10 @@ def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequ
             continue
         assert pap is not None and rec is not None
         makers, undecided = [], []
+        inert = [v for v in VARIANTS if not (reaches(v, claim.better) or reaches(v, claim.worse))]
         for v in VARIANTS:
+            if v in inert:
+                continue
             f = by.get((v, claim.key))
             if f is None or not _decided(f["verdict"]):
                 undecided.append(v)
@@ -684,21 +713,26 @@ def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequ
                 makers.append(v)
         text = (f"`paper` and `recommended` differ on \"{claim.text}\" (paper: {pap['verdict']}; "
                 f"recommended: {rec['verdict']}).")
+        def shown(v: str, cell: str) -> str:
+            return f"`{runs_of(v, cell)}/{cell}` seeds {seed_text(seeds[(runs_of(v, cell), cell)])}"
+
         if makers:
             text += " Paper's verdict comes back on recommended with " + "; ".join(
-                f"{VARIANTS[v][0]} alone (`{v}/{claim.better}` seeds {seed_text(seeds[(v, claim.better)])}, "
-                f"`{v}/{claim.worse}` seeds {seed_text(seeds[(v, claim.worse)])})" for v in makers
+                f"{VARIANTS[v][0]} alone ({shown(v, claim.better)}, {shown(v, claim.worse)})" for v in makers
             ) + ": the setting that makes the difference."
         elif not undecided:
-            text += (" None of paper's five settings alone brings paper's verdict back on recommended: they make "
-                     "the difference together.")
+            text += (" None of paper's settings that reach these algorithms brings paper's verdict back on "
+                     "recommended alone: they make the difference together.")
         if undecided:
             n = max(CELLS[claim.better].min_seeds, CELLS[claim.worse].min_seeds)
-            which = "variants" if len(undecided) == len(VARIANTS) else ",".join(undecided)
+            which = "variants" if len(undecided) + len(inert) == len(VARIANTS) else ",".join(undecided)
             text += (f" {'The' if not makers else 'Of the others, the'} one-setting variants that would "
                      f"{'name the setting' if not makers else 'add to it'} are not decided yet "
-                     f"({len(undecided)} of {len(VARIANTS)}): `softstewart reproduce --configs {which} "
-                     f"--cells {claim.better},{claim.worse} --seeds {seed_text(range(n), ',')}`.")
+                     f"({len(undecided)} of {len(VARIANTS) - len(inert)}): `softstewart reproduce --configs "
+                     f"{which} --cells {claim.better},{claim.worse} --seeds {seed_text(range(n), ',')}`.")
+        if inert:
+            text += (" " + " and ".join(VARIANTS[v][0] for v in inert)
+                     + f" reach{'es' if len(inert) == 1 else ''} neither algorithm.")
         notes.append(text)
     return notes
 

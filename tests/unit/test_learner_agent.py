@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from services.learner.factory import make_agent
+from services.runs.reproduce import VARIANT_REACH, VARIANTS
 from shared.config import load_config, replace
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -205,3 +206,28 @@ def test_the_agent_is_named_by_its_algorithm():
     with pytest.raises(ValueError, match="mppi or maxdiff"):
         ModelBasedAgent(cfg, algo="sac")
 
+
+
+def _actions(cfg, steps=24):
+    agent, obs, out = make_agent(cfg), START.copy(), []
+    for _ in range(steps):
+        a = agent.act(obs, explore=True)
+        out.append(a)
+        nxt, r = toy_step(obs, a)
+        agent.observe(obs, a, r, nxt)
+        agent.update()
+        obs = nxt
+    return np.array(out)
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_a_reproduce_variants_setting_changes_only_the_algorithms_it_is_said_to_reach(variant):
+    """reproduce's variants train no runs of the algorithms their setting does not reach, and use
+    recommended's runs there instead: that holds only if those agents act the same with it."""
+    sets = VARIANTS[variant][1]
+    if not all(k.startswith("learner.") for k in sets):  # the task's or the reward's: every agent meets it
+        assert VARIANT_REACH[variant] == ("mppi", "maxdiff", "sac")
+        return
+    for algo in ("mppi", "maxdiff", "sac"):
+        same = np.array_equal(_actions(cfg_for(algo)), _actions(cfg_for(algo, **sets)))
+        assert same != (algo in VARIANT_REACH[variant]), (variant, algo)

@@ -435,22 +435,32 @@ def test_where_the_configurations_differ_the_page_says_which_setting_or_how_to_f
     (note,) = data["differences"]
     assert note.startswith('`paper` and `recommended` differ on "Centre task: NN-MPPI ahead of SAC')
     assert "(paper: reproduced; recommended: not reproduced (within the seeds' spread))" in note
-    assert ("not decided yet (5 of 5): `softstewart reproduce --configs variants --cells center-mppi,center-sac "
+    assert ("not decided yet (4 of 4): `softstewart reproduce --configs variants --cells center-mppi,center-sac "
             "--seeds 0-2`") in note
+    assert note.endswith("MaxDiff's α in score units reaches neither algorithm.")  # no runs to ask for
 
-    # the variants ran: no bursts brings paper's verdict back, α in score units does not
-    s[("rec-no-bursts", "center-mppi")] = cell("mppi", (0.030, 0.031, 0.032))
-    s[("rec-no-bursts", "center-sac")] = cell("sac", (0.080, 0.085, 0.090))
-    s[("rec-alpha-score", "center-mppi")] = cell("mppi", (0.045, 0.030, 0.060))
-    s[("rec-alpha-score", "center-sac")] = cell("sac", (0.050, 0.090, 0.070))
+    # paper's K brings paper's verdict back (SAC plans nothing: recommended's SAC runs stand for it);
+    # Eq. 4's ε does not
+    s[("rec-paper-k", "center-mppi")] = cell("mppi", (0.030, 0.031, 0.032))
+    s[("rec-eps-add", "center-mppi")] = cell("mppi", (0.045, 0.030, 0.060))
+    s[("rec-eps-add", "center-sac")] = cell("sac", (0.050, 0.090, 0.070))
     (note,) = rp.tables(s)[1]["differences"]
-    assert ("with no bursts of random tilt alone (`rec-no-bursts/center-mppi` seeds 0-2, `rec-no-bursts/center-sac` "
-            "seeds 0-2): the setting that makes the difference.") in note
-    assert "not decided yet (3 of 5): `softstewart reproduce --configs rec-paper-k,rec-updates5,rec-eps-add " in note
+    assert ("with paper's K alone (`rec-paper-k/center-mppi` seeds 0-2, `recommended/center-sac` seeds 0-2): "
+            "the setting that makes the difference.") in note
+    assert "not decided yet (2 of 4): `softstewart reproduce --configs rec-updates5,rec-no-bursts " in note
 
-    for v in ("rec-paper-k", "rec-updates5", "rec-eps-add", "rec-no-bursts"):  # all five: recommended's verdict
+    for v in ("rec-paper-k", "rec-updates5", "rec-no-bursts"):  # every setting alone: recommended's verdict
         for c in ("center-mppi", "center-sac"):
-            s[(v, c)] = s[("rec-alpha-score", c)]
+            s[(v, c)] = s[("rec-eps-add", c)]
     (note,) = rp.tables(s)[1]["differences"]
-    assert note.endswith("None of paper's five settings alone brings paper's verdict back on recommended: they make "
-                         "the difference together.")
+    assert ("None of paper's settings that reach these algorithms brings paper's verdict back on recommended "
+            "alone: they make the difference together.") in note
+
+
+def test_a_variant_trains_only_the_algorithms_its_setting_reaches():
+    runs = rp.plan_runs(["rec-alpha-score", "rec-paper-k", "rec-no-bursts"], ["center-mppi", "center-sac",
+                                                                              "center-maxdiff"], [0])
+    assert [r.key for r in runs] == [
+        "rec-alpha-score/center-maxdiff/s0", "rec-paper-k/center-mppi/s0", "rec-paper-k/center-maxdiff/s0",
+        "rec-no-bursts/center-mppi/s0", "rec-no-bursts/center-sac/s0", "rec-no-bursts/center-maxdiff/s0"]
+    assert rp.runs_of("rec-paper-k", "center-sac") == "recommended" and rp.runs_of("paper", "center-sac") == "paper"
