@@ -413,6 +413,14 @@ def cell_stats(summaries: Sequence[dict]) -> dict[str, Any]:
     return out
 
 
+def costs_like(config: str) -> str:
+    """The configuration whose steps cost about what ``config``'s do: a variant's is recommended's,
+    or paper's where it plans with paper's K; any other's, its own."""
+    if config not in VARIANTS:
+        return config
+    return "paper" if "learner.samples" in VARIANTS[config][1] else "recommended"
+
+
 def _like(a: Cell, b: Cell) -> bool:
     """Cells whose steps cost about the same: one task, and both planners or neither."""
     return a.task == b.task and (a.algo == "sac") == (b.algo == "sac")
@@ -425,8 +433,9 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
     A run's training time a step is the first there is of: its own so far (``started``: the step and
     training wall time of its newest checkpoint, by run key), its cell's finished runs' (``finished``:
     their summaries, by configuration and cell), its cell's started runs', then the same two of the
-    configuration's like cells (``_like``); its evaluation costs what its cell's finished runs' did,
-    else a like cell's. The figures are the machines' that trained those runs.
+    configuration's like cells (``_like``; a variant's: also those of the configuration it costs like,
+    ``costs_like``); its evaluation costs what its cell's finished runs' did, else a like cell's. The
+    figures are the machines' that trained those runs.
     """
 
     def cell(key: str) -> tuple[str, str]:
@@ -444,7 +453,7 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
             return (c, n) == (run.config, run.cell.name)
 
         def like(c: str, n: str, run: Run = run) -> bool:
-            return c == run.config and n in CELLS and _like(CELLS[n], run.cell)
+            return c in (run.config, costs_like(run.config)) and n in CELLS and _like(CELLS[n], run.cell)
 
         step, wall = started.get(run.key, (0, 0.0))
         per_step = wall / step if step > 0 else rate(same)

@@ -325,6 +325,11 @@ def test_the_compute_left_comes_from_each_runs_own_rate_else_its_cells_else_a_li
     text = sw.left_text(3.6 * 3600, unknown, 2)
     assert "about 3.6 h of compute more" in text and "not counting 1 run(s) of `paper/arbitrary-sac`" in text
     assert sw.left_text(0.0, unknown, 1).startswith(" No estimate yet")
+    # a variant costs like recommended, or like paper where it plans with paper's K
+    done[("recommended", "center-mppi")] = [{"steps": 10_000, "train_wall_s": 500.0, "eval_wall_s": 50.0}]
+    variants = {r.key: r for r in rp.plan_runs(["rec-eps-add", "rec-paper-k"], ["fault-cut-mppi"], [0])}
+    assert rp.compute_left([variants["rec-eps-add/fault-cut-mppi/s0"]], done, {})[0] == pytest.approx(550.0)
+    assert rp.compute_left([variants["rec-paper-k/fault-cut-mppi/s0"]], done, {})[0] == pytest.approx(2_100.0)
 
 
 def test_the_two_configurations_are_compared_cell_by_cell():
