@@ -704,6 +704,10 @@ def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequ
     ``seeds``: the seeds that finished, by (configuration, cell).
     """
     by = {(f["config"], f["claim"]): f for f in findings}
+
+    def shown(v: str, cell: str) -> str:  # the runs that stand for variant v's of cell
+        return f"`{runs_of(v, cell)}/{cell}` seeds {seed_text(seeds[(runs_of(v, cell), cell)])}"
+
     notes = []
     for claim in CLAIMS:
         pap, rec = by.get(("paper", claim.key)), by.get(("recommended", claim.key))
@@ -722,13 +726,11 @@ def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequ
                 makers.append(v)
         text = (f"`paper` and `recommended` differ on \"{claim.text}\" (paper: {pap['verdict']}; "
                 f"recommended: {rec['verdict']}).")
-        def shown(v: str, cell: str) -> str:
-            return f"`{runs_of(v, cell)}/{cell}` seeds {seed_text(seeds[(runs_of(v, cell), cell)])}"
-
         if makers:
+            one = len(makers) == 1
             text += " Paper's verdict comes back on recommended with " + "; ".join(
                 f"{VARIANTS[v][0]} alone ({shown(v, claim.better)}, {shown(v, claim.worse)})" for v in makers
-            ) + ": the setting that makes the difference."
+            ) + f": the setting{'' if one else 's'} that make{'s' if one else ''} the difference."
         elif not undecided:
             text += (" None of paper's settings that reach these algorithms brings paper's verdict back on "
                      "recommended alone: they make the difference together.")
