@@ -389,21 +389,23 @@ def test_the_variants_are_the_settings_paper_differs_in_one_at_a_time():
         *rp.VARIANTS, "recommended"]
 
 
-def test_the_variant_whose_verdict_is_papers_is_named():
-    def cell(algo, errs):
-        return [_summary(algo, "center", k, e) for k, e in enumerate(errs)]
+def _center(algo, errs):
+    """A centre cell's summaries, one per seed, with these mean errors."""
+    return [_summary(algo, "center", k, e) for k, e in enumerate(errs)]
 
+
+def test_the_variant_whose_verdict_is_papers_is_named():
     s = {
         # recommended: MaxDiff ahead; paper: NN-MPPI ahead, as in the paper
-        ("recommended", "center-mppi"): cell("mppi", (0.045, 0.044, 0.046)),
-        ("recommended", "center-maxdiff"): cell("maxdiff", (0.029, 0.028, 0.030)),
-        ("paper", "center-mppi"): cell("mppi", (0.036, 0.035, 0.037)),
-        ("paper", "center-maxdiff"): cell("maxdiff", (0.044, 0.045, 0.043)),
+        ("recommended", "center-mppi"): _center("mppi", (0.045, 0.044, 0.046)),
+        ("recommended", "center-maxdiff"): _center("maxdiff", (0.029, 0.028, 0.030)),
+        ("paper", "center-mppi"): _center("mppi", (0.036, 0.035, 0.037)),
+        ("paper", "center-maxdiff"): _center("maxdiff", (0.044, 0.045, 0.043)),
         # α in score units moves MaxDiff behind; no bursts changes nothing
-        ("rec-alpha-score", "center-mppi"): cell("mppi", (0.045, 0.044, 0.046)),
-        ("rec-alpha-score", "center-maxdiff"): cell("maxdiff", (0.060, 0.058, 0.062)),
-        ("rec-no-bursts", "center-mppi"): cell("mppi", (0.045, 0.044, 0.046)),
-        ("rec-no-bursts", "center-maxdiff"): cell("maxdiff", (0.029, 0.030, 0.028)),
+        ("rec-alpha-score", "center-mppi"): _center("mppi", (0.045, 0.044, 0.046)),
+        ("rec-alpha-score", "center-maxdiff"): _center("maxdiff", (0.060, 0.058, 0.062)),
+        ("rec-no-bursts", "center-mppi"): _center("mppi", (0.045, 0.044, 0.046)),
+        ("rec-no-bursts", "center-maxdiff"): _center("maxdiff", (0.029, 0.030, 0.028)),
     }
     tables, _ = rp.tables(s)
     t = next(t for t in tables if t["caption"].startswith("One of paper's five settings"))
@@ -419,18 +421,15 @@ def test_the_variant_whose_verdict_is_papers_is_named():
 
 
 def test_where_the_configurations_differ_the_page_says_which_setting_or_how_to_find_it():
-    def cell(algo, errs):
-        return [_summary(algo, "center", k, e) for k, e in enumerate(errs)]
-
     s = {
         # paper: NN-MPPI ahead of SAC; recommended: within the spread
-        ("recommended", "center-mppi"): cell("mppi", (0.045, 0.030, 0.060)),
-        ("recommended", "center-sac"): cell("sac", (0.050, 0.090, 0.070)),
-        ("paper", "center-mppi"): cell("mppi", (0.033, 0.032, 0.034)),
-        ("paper", "center-sac"): cell("sac", (0.090, 0.095, 0.085)),
+        ("recommended", "center-mppi"): _center("mppi", (0.045, 0.030, 0.060)),
+        ("recommended", "center-sac"): _center("sac", (0.050, 0.090, 0.070)),
+        ("paper", "center-mppi"): _center("mppi", (0.033, 0.032, 0.034)),
+        ("paper", "center-sac"): _center("sac", (0.090, 0.095, 0.085)),
         # the same verdict on both: no line
-        ("recommended", "center-maxdiff"): cell("maxdiff", (0.045, 0.030, 0.060)),
-        ("paper", "center-maxdiff"): cell("maxdiff", (0.033, 0.050, 0.040)),
+        ("recommended", "center-maxdiff"): _center("maxdiff", (0.045, 0.030, 0.060)),
+        ("paper", "center-maxdiff"): _center("maxdiff", (0.033, 0.050, 0.040)),
         # one seed on a side is not decided: no line either
         ("paper", "fault-cut-mppi"): [_summary("mppi", "center", 0, 0.03, settled=0.09, fault="cut")],
         ("recommended", "fault-cut-mppi"): [_summary("mppi", "center", k, 0.03, settled=0.01, fault="cut")
@@ -446,9 +445,9 @@ def test_where_the_configurations_differ_the_page_says_which_setting_or_how_to_f
 
     # paper's K brings paper's verdict back (SAC plans nothing: recommended's SAC runs stand for it);
     # Eq. 4's ε does not
-    s[("rec-paper-k", "center-mppi")] = cell("mppi", (0.030, 0.031, 0.032))
-    s[("rec-eps-add", "center-mppi")] = cell("mppi", (0.045, 0.030, 0.060))
-    s[("rec-eps-add", "center-sac")] = cell("sac", (0.050, 0.090, 0.070))
+    s[("rec-paper-k", "center-mppi")] = _center("mppi", (0.030, 0.031, 0.032))
+    s[("rec-eps-add", "center-mppi")] = _center("mppi", (0.045, 0.030, 0.060))
+    s[("rec-eps-add", "center-sac")] = _center("sac", (0.050, 0.090, 0.070))
     (note,) = rp.tables(s)[1]["differences"]
     assert ("with paper's K alone (`rec-paper-k/center-mppi` seeds 0-2, `recommended/center-sac` seeds 0-2): "
             "the setting that makes the difference.") in note
