@@ -40,6 +40,7 @@ one command that makes them all.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -50,7 +51,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import Iterator, TextIO
 
 from services.runs import keep as kp
 from services.runs import reproduce as rp
@@ -89,25 +90,42 @@ def check_settings(sweep: Path, settings: dict, write: bool = True, flag: str = 
     The same holds for a folder of kept runs (``flag`` ``--keep``): its runs go into one record's tables.
     """
     path = Path(sweep) / SWEEP_FILE
-    data: dict = {}
-    if path.is_file():
-        try:
-            data = json.loads(path.read_text())
-            had = data.get("settings")
-        except (OSError, json.JSONDecodeError, AttributeError):
-            data, had = {}, None
-        if had is not None and had != settings:
-            diff = [k for k in sorted(set(had) | set(settings)) if had.get(k) != settings.get(k)]
-            raise rp.ReproduceError(
-                f"{sweep} was started with other settings ({', '.join(f'{k}: {had.get(k)!r}' for k in diff)}); "
-                f"continue it with those, or use another {flag}"
-            )
-        if had is not None:
-            return
-    if not write:
+    if not path.is_file() and not write:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rundir.atomic_write(path, json.dumps({**data, "settings": settings}, indent=1) + "\n")
+    with _sweep_file(sweep):
+        data: dict = {}
+        if path.is_file():
+            try:
+                data = json.loads(path.read_text())
+                had = data.get("settings")
+            except (OSError, json.JSONDecodeError, AttributeError):
+                data, had = {}, None
+            if had is not None and had != settings:
+                diff = [k for k in sorted(set(had) | set(settings)) if had.get(k) != settings.get(k)]
+                raise rp.ReproduceError(
+                    f"{sweep} was started with other settings ({', '.join(f'{k}: {had.get(k)!r}' for k in diff)}); "
+                    f"continue it with those, or use another {flag}"
+                )
+            if had is not None:
+                return
+        if write:
+            rundir.atomic_write(path, json.dumps({**data, "settings": settings}, indent=1) + "\n")
+
+
+@contextlib.contextmanager
+def _sweep_file(folder: Path) -> Iterator[None]:
+    """Hold ``folder``'s ``sweep.json`` for one read-modify-write: two sweeps may share a folder
+    (their runs' locks keep them apart), and a note one of them adds must not be lost to the other's.
+    The lock is on the folder itself, so a kept folder gets no lock file to commit."""
+    import fcntl
+
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def lock(path: Path) -> int | None:
@@ -132,17 +150,18 @@ def note_start(sweep: Path, run: rp.Run, commit: str | None, machine: str | None
     """Add the commit a run (re)starts at, and the CPU it runs on, to ``sweep.json`` (the record says
     which code trained it, and on what: a sweep spans sessions, and their machines differ)."""
     path = Path(sweep) / SWEEP_FILE
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        data = {}
-    for what, value in (("runs", commit), ("machines", machine)):
-        if value is None:
-            continue
-        seen = data.setdefault(what, {}).setdefault(run.key, [])
-        if value not in seen:
-            seen.append(value)
-    rundir.atomic_write(path, json.dumps(data, indent=1) + "\n")
+    with _sweep_file(sweep):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            data = {}
+        for what, value in (("runs", commit), ("machines", machine)):
+            if value is None:
+                continue
+            seen = data.setdefault(what, {}).setdefault(run.key, [])
+            if value not in seen:
+                seen.append(value)
+        rundir.atomic_write(path, json.dumps(data, indent=1) + "\n")
 
 
 def run_commits(sweep: Path, field: str = "runs") -> dict[str, list[str]]:

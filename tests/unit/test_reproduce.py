@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -281,6 +282,34 @@ def test_a_run_that_a_train_is_running_now_is_not_started_again(tmp_path):
     finally:
         os.close(held)
     assert [state for _, state, _ in sweep.plan()] == ["fresh", "fresh"]
+
+
+def _note_many(folder: str, seed: int, n: int) -> None:
+    runs = rp.plan_runs(["recommended"], ["center-mppi"], [seed], steps=10)
+    for k in range(n):
+        sw.note_start(Path(folder), runs[0], f"commit-{seed}-{k}")
+
+
+def test_two_sweeps_sharing_a_folder_lose_none_of_each_others_notes(tmp_path):
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_note_many, args=(str(tmp_path), seed, 150)) for seed in (0, 1)]
+    for p in procs:
+        p.start()
+    try:
+        for p in procs:
+            p.join(timeout=60)
+            assert p.exitcode == 0
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=10)
+    commits = sw.run_commits(tmp_path)
+    assert {k: len(v) for k, v in commits.items()} == {"recommended/center-mppi/s0": 150,
+                                                      "recommended/center-mppi/s1": 150}
+    assert sorted(p.name for p in tmp_path.iterdir()) == [sw.SWEEP_FILE]  # no lock file left beside it
 
 
 def test_a_running_run_says_its_step_rate_and_time_left_from_its_log(tmp_path):
