@@ -310,7 +310,8 @@ def register(app: typer.Typer) -> None:
         except (rp.ReproduceError, ConfigError) as e:
             _fail(str(e))
         # the page holds every finished run of these folders, not only the ones this command asked for
-        cover = sw.covering([out, keep_dir], runs, steps=steps, steps_scale=steps_scale)
+        covers = sw.covering([out, keep_dir], runs, steps=steps, steps_scale=steps_scale)
+        cover = [r for plan in covers for r in plan]
         page = [r for r in cover if r in outcome.done or (r not in runs and sweep.finished(r))]
         if page:  # a stopped sweep too: what finished is recorded, the rest noted as not finished
             argv = sys.argv[sys.argv.index("reproduce") + 1:] if "reproduce" in sys.argv else []
@@ -318,7 +319,8 @@ def register(app: typer.Typer) -> None:
             left = [r for r in cover if r not in page and r.key not in failed]
             path = sw.write_results(
                 out, page, list(dict.fromkeys(r.config for r in cover)), record_id=record,
-                commands=sw.cover_command(cover, argv), machine_text=machine_text, headline=headline,
+                commands=[line for plan in covers for line in sw.cover_command(plan, argv)],
+                machine_text=machine_text, headline=headline,
                 failed=outcome.failed, unfinished=len(left),
                 parked=sweep.parked([r for r in cover if r not in page]),
                 left=sweep.compute_left(left) if left else None,

@@ -517,10 +517,11 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
     """The record's tables from {(config, cell): [summary per seed]}; also the figures as data."""
     stats = {key: cell_stats(runs) for key, runs in summaries.items() if runs}
     configs = [c for c in CONFIGS if any(k[0] == c for k in stats)]
+    main = [c for c in configs if c not in VARIANTS]  # a variant's runs: in the table of paper's settings
     cm, mins = ".2f", ".1f"
 
     def cells_of(group: str):
-        for config in configs:
+        for config in main:
             for name, cell in CELLS.items():
                 if cell.group == group and (config, name) in stats:
                     yield config, cell, stats[(config, name)]
@@ -549,7 +550,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
         "rows": t3_rows,
     }
     fault_rows = []
-    for config in configs:
+    for config in main:
         for algo in ("mppi", "maxdiff"):
             for cond, name in (("intact", f"center-{algo}"), ("buckled", f"fault-buckle-{algo}"),
                                ("cut", f"fault-cut-{algo}")):
@@ -575,7 +576,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
         "rows": fault_rows,
     }
     abl_rows = []
-    for config in configs:
+    for config in main:
         pair = [(config, "arbitrary-maxdiff"), (config, "nocurriculum-maxdiff")]
         if pair[1] not in stats:
             continue
@@ -610,6 +611,8 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
             unit = "MSE" if claim.metric == "mse_m2" else "error"
             ours = _ours_text(cmp, claim.metric, unit)
             findings.append({"config": config, "claim": claim.key, "ours": ours, **cmp})
+            if config in VARIANTS:
+                continue
             finding_rows.append({"config": config, "claim": claim.text, "paper": claim.paper, "ours": ours,
                                  "seeds": f"{cmp['n_better']} / {cmp['n_worse']}", "verdict": cmp["verdict"]})
     findings_table = {
@@ -647,7 +650,7 @@ def tables(summaries: dict[tuple[str, str], list[dict]]) -> tuple[list[dict], di
         "rows": setting_rows,
     }
     both_rows = []
-    if len(configs) > 1:
+    if len(main) > 1:
         for name, cell in CELLS.items():
             a, b = stats.get(("recommended", name)), stats.get(("paper", name))
             if a is None or b is None:
@@ -708,13 +711,16 @@ def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequ
     def shown(v: str, cell: str) -> str:  # the runs that stand for variant v's of cell
         return f"`{runs_of(v, cell)}/{cell}` seeds {seed_text(seeds[(runs_of(v, cell), cell)])}"
 
+    def alone(vs: list[str], claim: Claim) -> str:  # each variant's setting, with the runs that show it
+        return "; ".join(f"{VARIANTS[v][0]} alone ({shown(v, claim.better)}, {shown(v, claim.worse)})" for v in vs)
+
     notes = []
     for claim in CLAIMS:
         pap, rec = by.get(("paper", claim.key)), by.get(("recommended", claim.key))
         if not _differ(pap, rec):
             continue
         assert pap is not None and rec is not None
-        makers, undecided = [], []
+        makers, others, undecided = [], [], []
         inert = [v for v in VARIANTS if not (reaches(v, claim.better) or reaches(v, claim.worse))]
         for v in VARIANTS:
             if v in inert:
@@ -722,22 +728,25 @@ def difference_notes(findings: Sequence[dict], seeds: dict[tuple[str, str], Sequ
             f = by.get((v, claim.key))
             if f is None or not _decided(f["verdict"]):
                 undecided.append(v)
-            elif f["verdict"] == pap["verdict"]:
-                makers.append(v)
+            else:
+                (makers if f["verdict"] == pap["verdict"] else others).append(v)
+
         text = (f"`paper` and `recommended` differ on \"{claim.text}\" (paper: {pap['verdict']}; "
                 f"recommended: {rec['verdict']}).")
         if makers:
             one = len(makers) == 1
-            text += " Paper's verdict comes back on recommended with " + "; ".join(
-                f"{VARIANTS[v][0]} alone ({shown(v, claim.better)}, {shown(v, claim.worse)})" for v in makers
-            ) + f": the setting{'' if one else 's'} that make{'s' if one else ''} the difference."
+            text += (f" Paper's verdict comes back on recommended with {alone(makers, claim)}: the setting"
+                     f"{'' if one else 's'} that make{'s' if one else ''} the difference.")
         elif not undecided:
             text += (" None of paper's settings that reach these algorithms brings paper's verdict back on "
                      "recommended alone: they make the difference together.")
+        if others:
+            text += f" It does not come back with {alone(others, claim)}."
         if undecided:
             n = max(CELLS[claim.better].min_seeds, CELLS[claim.worse].min_seeds)
             which = "variants" if len(undecided) + len(inert) == len(VARIANTS) else ",".join(undecided)
-            text += (f" {'The' if not makers else 'Of the others, the'} one-setting variants that would "
+            lead = "Of the others, the" if makers else ("The other" if others else "The")
+            text += (f" {lead} one-setting variants that would "
                      f"{'name the setting' if not makers else 'add to it'} are not decided yet "
                      f"({len(undecided)} of {len(VARIANTS) - len(inert)}): `softstewart reproduce --configs "
                      f"{which} --cells {claim.better},{claim.worse} --seeds {seed_text(range(n), ',')}`.")

@@ -35,7 +35,8 @@ each parked one got to, and the compute they need: ``Sweep.compute_left``) and
 the figures of ``services/runs/figures.py`` as PNG files under
 ``figures/<record>/``. The record covers every finished run of the
 sweep and keep folders (``covering``): earlier commands' cells too, under the
-one command that makes them all.
+commands that make them all (one for paper and recommended, one for each group of
+variants that ran the same cells).
 """
 
 from __future__ import annotations
@@ -558,17 +559,25 @@ def _length(run_dir: Path) -> int | None:
 
 
 def covering(folders: list[Path | None], runs: list[rp.Run], *, steps: int | None = None,
-             steps_scale: float = 1.0) -> list[rp.Run]:
-    """The runs of one command that covers ``runs`` and every run of the same lengths found in
-    ``folders`` (the sweep folder, its keep): the union of their configurations, cells and seeds.
+             steps_scale: float = 1.0) -> list[list[rp.Run]]:
+    """The plans of the commands that cover ``runs`` and every run of the same lengths found in
+    ``folders`` (the sweep folder, its keep): one for ``paper`` and ``recommended``, the union of
+    their cells and seeds; one for each group of variants that ran the same cells and seeds.
 
-    The results page is this whole plan, not only what one command asked: a sweep run one cell at a
-    time into the same folders then still writes a page with every cell, and the page's command is
-    the one that makes all of it.
+    The results page is these whole plans, not only what one command asked: a sweep run one cell at a
+    time into the same folders then still writes a page with every cell, and the page's commands are
+    the ones that make all of it. A variant answers the claims of the cells it ran: a plan of it on
+    every cell would count runs nobody needs as not finished.
     """
-    configs = {r.config for r in runs}
-    cells = {r.cell.name for r in runs}
-    seeds = {r.seed for r in runs}
+    found: dict[str, tuple[set[str], set[int]]] = {}
+
+    def add(config: str, cell: str, seed: int) -> None:
+        cells, seeds = found.setdefault(config, (set(), set()))
+        cells.add(cell)
+        seeds.add(seed)
+
+    for r in runs:
+        add(r.config, r.cell.name, r.seed)
     for base in folders:
         if base is None or not Path(base).is_dir():
             continue
@@ -581,11 +590,16 @@ def covering(folders: list[Path | None], runs: list[rp.Run], *, steps: int | Non
                     want = rp.plan_runs([cdir.name], [celldir.name], [int(m[1])], steps=steps,
                                         steps_scale=steps_scale)[0].steps
                     if _length(sdir) == want:
-                        configs.add(cdir.name)
-                        cells.add(celldir.name)
-                        seeds.add(int(m[1]))
-    return rp.plan_runs([c for c in rp.CONFIGS if c in configs], [n for n in rp.CELLS if n in cells],
-                        sorted(seeds), steps=steps, steps_scale=steps_scale)
+                        add(cdir.name, celldir.name, int(m[1]))
+    main = [c for c in rp.CONFIGS if c in found and c not in rp.VARIANTS]
+    groups = [(main, set().union(*(found[c][0] for c in main)), set().union(*(found[c][1] for c in main)))]
+    by_runs: dict[tuple[frozenset, frozenset], list[str]] = {}
+    for v in (v for v in rp.VARIANTS if v in found):
+        by_runs.setdefault((frozenset(found[v][0]), frozenset(found[v][1])), []).append(v)
+    groups += [(variants, cells, seeds) for (cells, seeds), variants in by_runs.items()]
+    plans = [rp.plan_runs(configs, [n for n in rp.CELLS if n in cells], sorted(seeds), steps=steps,
+                          steps_scale=steps_scale) for configs, cells, seeds in groups if configs]
+    return [p for p in plans if p]
 
 
 def cover_command(cover: list[rp.Run], argv: list[str]) -> list[str]:
@@ -610,7 +624,7 @@ def summaries(sweep: Path, runs: list[rp.Run]) -> dict[tuple[str, str], list[dic
     return out
 
 
-def _setting(sums: dict[tuple[str, str], list[dict]], configs: list[str]) -> str:
+def _setting(sums: dict[tuple[str, str], list[dict]], configs: list[str], variants: list[str] = ()) -> str:
     evals = {}
     for (_config, name), runs in sums.items():
         ev = runs[0]["eval"]
@@ -618,6 +632,10 @@ def _setting(sums: dict[tuple[str, str], list[dict]], configs: list[str]) -> str
     parts = [f"{task}: {proto}, {n} setpoints × {steps} steps" for task, (proto, n, steps) in sorted(evals.items())]
     presets = "; ".join(f"`{c}`: presets {', '.join(sorted(set(rp.CONFIGS[c].values())))}{rp.cpu_samples_text(c)}"
                         for c in configs)
+    if variants:
+        presets += ("; and one-setting variants of recommended ("
+                    + ", ".join(f"`{v}`: {rp.VARIANTS[v][0]}" for v in variants)
+                    + "), whose runs are in the table of paper's settings and the cells' table only")
     return (
         "The paper's experiments on the simulated rig (its default plant), each run an ordinary "
         "`softstewart train` run directory: single-shot, reset-free training, then the task's evaluation with "
@@ -673,7 +691,9 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
     for old in fig_dir.glob("*.png"):  # this record's figures only: drawn afresh below
         old.unlink()
     figs = []
-    for config in configs:
+    main = [c for c in configs if c not in rp.VARIANTS]  # a variant's runs are in its table of settings only
+    variants = [c for c in configs if c in rp.VARIANTS]
+    for config in main:
         loaded = [_load_run(run.dir(sweep)) for run in runs if run.config == config]
         for path, caption in figures.sweep_figures(loaded, fig_dir, prefix=f"{config}-"):
             figs.append({"path": f"figures/{record_id}/{path.name}", "caption": f"`{config}`: {caption}"})
@@ -687,8 +707,10 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
     for run, why in failed or []:
         notes.append(f"`{run.key}` failed ({why}); not in the tables.")
     if unfinished:
-        notes.append(f"{unfinished} run(s) of the command below are not finished yet; the tables hold the "
-                     f"{len(runs)} that are. The same command continues them" + (
+        many = len(commands) > 1
+        notes.append(f"{unfinished} run(s) of the command{'s' if many else ''} below are not finished yet; the "
+                     f"tables hold the {len(runs)} that are. The same command{'s continue' if many else ' continues'} "
+                     "them" + (
                          ", the parked ones from their checkpoints: " + ", ".join(
                              f"`{k}` at step {n:,}" for k, n in parked.items()) if parked else "") + "."
                      + (left_text(*left, unfinished) if left else ""))
@@ -712,12 +734,12 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
                  "plus its last evaluation's).")
     return results.record(
         record_id,
-        f"The paper's experiments reproduced ({', '.join(f'`{c}`' for c in configs)})",
+        f"The paper's experiments reproduced ({', '.join(f'`{c}`' for c in main)})",
         commands,
         tables,
         machine_text=machine_text,
         order=5,
-        setting=_setting(sums, configs),
+        setting=_setting(sums, main, variants),
         notes=notes,
         headline=data.pop("table3") if headline else None,
         figures=figs,

@@ -203,7 +203,7 @@ def test_the_page_covers_every_finished_run_of_its_folders_not_only_the_asked_ce
     kp.keep_run(_finished_run(tmp_path / "k", 50), earlier[3].dir(keep))  # center-sac s0: kept only
     _unfinished_run(earlier[4].dir(keep), 50, 20)  # center-sac s1: parked
     _finished_run(rp.plan_runs(["recommended"], ["center-maxdiff"], [7], steps=60)[0].dir(sweep), 60)  # other length
-    cover = sw.covering([sweep, keep], asked, steps=50)
+    (cover,) = sw.covering([sweep, keep], asked, steps=50)
     assert [r.key for r in cover] == [f"recommended/{c}/s{s}" for c in ("center-mppi", "center-sac", "arbitrary-mppi")
                                       for s in (0, 1, 2)]
     s = sw.Sweep(sweep, asked, rp.Options(), stream=None, keep=keep)
@@ -215,3 +215,37 @@ def test_the_page_covers_every_finished_run_of_its_folders_not_only_the_asked_ce
     every = rp.plan_runs(["paper", "recommended"], list(rp.CELLS), [0, 2], steps=50)
     assert sw.cover_command(every, ["--steps", "50"]) == [
         "softstewart reproduce --cells all --configs paper,recommended --seeds 0,2 --steps 50"]
+
+
+def test_a_variant_is_covered_on_the_cells_it_ran_not_on_every_cell(tmp_path):
+    sweep = tmp_path / "sweep"
+    for run in rp.plan_runs(["recommended"], ["center-mppi", "arbitrary-sac"], [0], steps=50):
+        _finished_run(run.dir(sweep), 50, seed=run.seed)
+    # two variants on the buckled claim's cells (one seed of one parked), one on two centre cells and SAC's
+    for v, cells in (("rec-no-bursts", ["center-mppi", "fault-buckle-mppi"]),
+                     ("rec-paper-k", ["center-mppi", "fault-buckle-mppi"]),
+                     ("rec-updates5", ["center-mppi", "center-sac", "center-maxdiff"])):
+        for run in rp.plan_runs([v], cells, [0, 1], steps=50):
+            _finished_run(run.dir(sweep), 50, seed=run.seed)
+    parked = rp.plan_runs(["rec-no-bursts"], ["fault-buckle-mppi"], [2], steps=50)[0]
+    _unfinished_run(parked.dir(sweep), 50, 20)
+    covers = sw.covering([sweep], [], steps=50)
+    assert [sorted({r.key.rsplit("/", 1)[0] for r in plan}) for plan in covers] == [
+        ["recommended/arbitrary-sac", "recommended/center-mppi"],
+        ["rec-paper-k/center-mppi", "rec-paper-k/fault-buckle-mppi"],
+        # updates per step reach the planners only: the variant trains no SAC of its own
+        ["rec-updates5/center-maxdiff", "rec-updates5/center-mppi"],
+        ["rec-no-bursts/center-mppi", "rec-no-bursts/fault-buckle-mppi"],
+    ]
+    assert [len(plan) for plan in covers] == [2, 4, 4, 6]  # no-bursts' seed 2 on its own cells, not on every cell
+    assert [line for plan in covers for line in sw.cover_command(plan, ["--steps", "50"])] == [
+        "softstewart reproduce --cells center-mppi,arbitrary-sac --seeds 0 --steps 50",
+        "softstewart reproduce --cells center-mppi,fault-buckle-mppi --configs rec-paper-k --seeds 0,1 --steps 50",
+        "softstewart reproduce --cells center-mppi,center-maxdiff --configs rec-updates5 --seeds 0,1 --steps 50",
+        "softstewart reproduce --cells center-mppi,fault-buckle-mppi --configs rec-no-bursts --seeds 0-2 --steps 50",
+    ]
+    # variants that ran the same cells and seeds share one command
+    _finished_run(rp.plan_runs(["rec-paper-k"], ["fault-buckle-mppi"], [2], steps=50)[0].dir(sweep), 50, seed=2)
+    _finished_run(rp.plan_runs(["rec-paper-k"], ["center-mppi"], [2], steps=50)[0].dir(sweep), 50, seed=2)
+    assert sw.cover_command(sw.covering([sweep], [], steps=50)[1], []) == [
+        "softstewart reproduce --cells center-mppi,fault-buckle-mppi --configs rec-paper-k,rec-no-bursts --seeds 0-2"]

@@ -447,6 +447,13 @@ def test_the_variant_whose_verdict_is_papers_is_named():
     ]
     assert "Paper's setting" in results.render_page([{"id": "r", "title": "R", "commands": ["c"], "commit": "0" * 40,
                                                       "machine": "m", "date": "d", "tables": tables}])
+    # a variant's runs are in that table and the cells' table, not beside the paper's Table III or findings
+    for t in tables:
+        configs = {r["config"] for r in t["rows"] if "config" in r}
+        if t["caption"].startswith("Each cell's runs"):
+            assert {"rec-alpha-score", "rec-no-bursts"} < configs
+        else:
+            assert configs <= {"paper", "recommended"}, t["caption"]
 
 
 def test_where_the_configurations_differ_the_page_says_which_setting_or_how_to_find_it():
@@ -480,6 +487,8 @@ def test_where_the_configurations_differ_the_page_says_which_setting_or_how_to_f
     (note,) = rp.tables(s)[1]["differences"]
     assert ("with paper's K alone (`rec-paper-k/center-mppi` seeds 0-2, `recommended/center-sac` seeds 0-2): "
             "the setting that makes the difference.") in note
+    assert ("It does not come back with Eq. 4's ε added alone (`rec-eps-add/center-mppi` seeds 0-2, "
+            "`rec-eps-add/center-sac` seeds 0-2).") in note
     assert "not decided yet (2 of 4): `softstewart reproduce --configs rec-updates5,rec-no-bursts " in note
 
     for v in ("rec-paper-k", "rec-updates5", "rec-no-bursts"):  # every setting alone: recommended's verdict
