@@ -588,8 +588,8 @@ def covering(folders: list[Path | None], runs: list[rp.Run], *, steps: int | Non
                     if not m or not sdir.is_dir():
                         continue
                     want = rp.plan_runs([cdir.name], [celldir.name], [int(m[1])], steps=steps,
-                                        steps_scale=steps_scale)[0].steps
-                    if _length(sdir) == want:
+                                        steps_scale=steps_scale)  # none: a cell the variant does not reach
+                    if want and _length(sdir) == want[0].steps:
                         add(cdir.name, celldir.name, int(m[1]))
     main = [c for c in rp.CONFIGS if c in found and c not in rp.VARIANTS]
     groups = [(main, set().union(*(found[c][0] for c in main)), set().union(*(found[c][1] for c in main)))]

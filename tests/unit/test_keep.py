@@ -229,6 +229,7 @@ def test_a_variant_is_covered_on_the_cells_it_ran_not_on_every_cell(tmp_path):
             _finished_run(run.dir(sweep), 50, seed=run.seed)
     parked = rp.plan_runs(["rec-no-bursts"], ["fault-buckle-mppi"], [2], steps=50)[0]
     _unfinished_run(parked.dir(sweep), 50, 20)
+    _finished_run(sweep / "rec-paper-k" / "center-sac" / "s0", 50)  # a run of a cell the variant does not reach
     covers = sw.covering([sweep], [], steps=50)
     assert [sorted({r.key.rsplit("/", 1)[0] for r in plan}) for plan in covers] == [
         ["recommended/arbitrary-sac", "recommended/center-mppi"],
