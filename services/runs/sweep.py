@@ -670,6 +670,26 @@ def left_text(seconds: float, unknown: list[rp.Run], n: int) -> str:
     return text + "."
 
 
+def machines_note(runs: list[rp.Run], machines: dict[str, list[str]]) -> str:
+    """Which CPUs trained the runs, and which runs were resumed on another CPU than they started on: their
+    compute adds both machines' wall times, and CPUs of this project's kind train at rates up to 2x apart."""
+    on: dict[str, int] = {}
+    mixed = []
+    for run in runs:
+        cpus = machines.get(run.key) or ["a CPU not recorded (trained before the sweep noted it)"]
+        for m in cpus:
+            on[m] = on.get(m, 0) + 1
+        if len(cpus) > 1:
+            mixed.append(f"`{run.key}` (on {' then '.join(cpus)})")
+    text = ("The runs were trained on " + ", ".join(f"{m} ({n} run(s))" for m, n in sorted(on.items()))
+            + ": compute per run is that machine's (its training wall time over all its resumes, "
+            "plus its last evaluation's)")
+    if mixed:
+        text += (f"; {len(mixed)} run(s) were resumed on another CPU, so their compute adds the machines' "
+                 "times: " + ", ".join(mixed))
+    return text + "."
+
+
 def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record_id: str, commands: list[str],
                   machine_text: str, headline: bool = True, failed: list[tuple[rp.Run, str]] | None = None,
                   unfinished: int = 0, parked: dict[str, int] | None = None,
@@ -724,14 +744,7 @@ def write_results(sweep: Path, runs: list[rp.Run], configs: list[str], *, record
         notes.append("The runs were trained at commit(s) " + ", ".join(
             f"`{c[:12]}{' with uncommitted changes' if c.endswith('+dirty') else ''}` ({n} run(s))"
             for c, n in sorted(trained.items())) + "; the page was made at the commit below.")
-    on: dict[str, int] = {}
-    machines = run_commits(sweep, "machines")
-    for run in runs:
-        for m in machines.get(run.key, ["a CPU not recorded (trained before the sweep noted it)"]):
-            on[m] = on.get(m, 0) + 1
-    notes.append("The runs were trained on " + ", ".join(f"{m} ({n} run(s))" for m, n in sorted(on.items()))
-                 + ": compute per run is that machine's (its training wall time over all its resumes, "
-                 "plus its last evaluation's).")
+    notes.append(machines_note(runs, run_commits(sweep, "machines")))
     return results.record(
         record_id,
         f"The paper's experiments reproduced ({', '.join(f'`{c}`' for c in main)})",

@@ -361,6 +361,16 @@ def test_the_compute_left_comes_from_each_runs_own_rate_else_its_cells_else_a_li
     assert rp.compute_left([variants["rec-paper-k/fault-cut-mppi/s0"]], done, {})[0] == pytest.approx(2_100.0)
 
 
+def test_the_page_names_the_runs_resumed_on_another_cpu():
+    runs = rp.plan_runs(["paper"], ["center-mppi"], [0, 1, 2])
+    zen3, zen1 = "AMD EPYC (family 25, model 1)", "AMD EPYC (family 23, model 1)"
+    machines = {runs[0].key: [zen3], runs[1].key: [zen3, zen1]}
+    text = sw.machines_note(runs, machines)
+    assert f"{zen3} (2 run(s))" in text and f"{zen1} (1 run(s))" in text and "not recorded" in text
+    assert "1 run(s) were resumed on another CPU" in text and f"`{runs[1].key}` (on {zen3} then {zen1})" in text
+    assert "resumed on another CPU" not in sw.machines_note(runs[:1], machines)
+
+
 def test_the_two_configurations_are_compared_cell_by_cell():
     s = {
         ("recommended", "center-mppi"): [_summary("mppi", "center", k, e) for k, e in enumerate((0.020, 0.021, 0.019))],
