@@ -361,9 +361,19 @@ class Sweep:
         copy_notes(self.sweep, self.keep, run)
 
     def restore(self, run: rp.Run) -> None:
-        """Put a kept run into the sweep folder, as if trained there (the commits it was trained at too)."""
+        """Put a kept run into the sweep folder, as if trained there (the commits it was trained at too).
+
+        Two sweeps sharing a folder write their pages at the same stop: the copy is made under the folder's
+        lock and only where the run is not there finished already, so neither replaces a run the other reads.
+        """
         assert self.keep is not None
-        kp.restore_run(run.dir(self.keep), run.dir(self.sweep))
+        with _sweep_file(self.sweep):
+            try:
+                there = inspect(run, self.sweep) == "done"
+            except rp.ReproduceError:
+                there = False
+            if not there:
+                kp.restore_run(run.dir(self.keep), run.dir(self.sweep))
         copy_notes(self.keep, self.sweep, run)
 
     def park(self, run: rp.Run) -> None:

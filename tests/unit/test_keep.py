@@ -147,6 +147,22 @@ def _unfinished_run(path, steps, at, cfg=None):
     return path, size
 
 
+def test_a_kept_run_restored_twice_is_copied_once(tmp_path):
+    # two sweeps sharing a folder both restore the kept runs when they stop; the second must not replace
+    # the directory the first is reading (FileNotFoundError on its summary.json before)
+    run = rp.plan_runs(["recommended"], ["center-mppi"], [0], steps=50)[0]
+    keep, fresh = tmp_path / "keep", tmp_path / "fresh"
+    _finished_run(run.dir(tmp_path / "first"), 50)
+    sw.Sweep(tmp_path / "first", [run], rp.Options(), stream=None, keep=keep).keep_run(run)
+    s = sw.Sweep(fresh, [run], rp.Options(), stream=None, keep=keep)
+    assert s.finished(run)
+    marker = run.dir(fresh) / "read-by-the-other-sweep"
+    marker.write_text("x")
+    s.restore(run)
+    assert marker.is_file() and sw.inspect(run, fresh) == "done"
+    assert not (run.dir(fresh).parent / f".tmp-{run.dir(fresh).name}").exists()
+
+
 def test_an_unfinished_run_is_parked_and_a_fresh_machine_resumes_it_from_there(tmp_path):
     run = rp.plan_runs(["recommended"], ["center-mppi"], [0], steps=50)[0]
     first, keep, fresh = tmp_path / "first", tmp_path / "keep", tmp_path / "fresh"
