@@ -89,7 +89,8 @@ def test_record_reads_back_with_schemas_and_counts_and_replay_gives_the_same_sta
             seqs.setdefault(name, []).append(m.sequence)  # the message's seq (a frame record has no field for it)
             recorded.setdefault(name, []).append(msg)
     # every message published while it listened was written, or (frames, when the writer falls behind on a
-    # starved machine) dropped and counted in the recorder's last line
+    # starved machine) dropped and counted in the recorder's last line; a few frames may also be lost on the
+    # way, since the bus drops rather than blocks a congested publisher (148 MB in 4 s: 2 of 174 on a Zen 1)
     m = re.search(r"dropped (\{.*?\})", rec.output())
     dropped = json.loads(m.group(1)) if m else {}
     assert set(dropped) <= {"frame"}, rec.output()
@@ -98,7 +99,8 @@ def test_record_reads_back_with_schemas_and_counts_and_replay_gives_the_same_sta
         assert len(got) == counts.get(chans[name].id, 0), name
         assert got and len(set(got)) == len(got), name
         gaps = (got[-1] - got[0] + 1) - len(got)
-        assert gaps <= dropped.get(name, 0), f"{name}: {gaps} messages neither written nor counted as dropped"
+        in_transit = 0.05 * len(got) if name == "frame" else 0
+        assert gaps <= dropped.get(name, 0) + in_transit, f"{name}: {gaps} messages neither written nor counted as dropped"
     assert dropped.get("frame", 0) <= 0.5 * len(seqs["frame"]), dropped
     assert len(seqs["frame"]) >= 30 * RECORD_S * 0.5  # the sim renders at 60 Hz
     moving = [math.hypot(*m.puck_vel_mps) for m in recorded["state"] if m.puck_valid]
