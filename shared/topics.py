@@ -55,6 +55,10 @@ SERVICE_TOPICS = {
     "supervisor": "schedule",
 }
 
+# topics that one process publishes on a rig, so that a gap in their ``seq`` is a message lost on the way
+# (the bus drops rather than blocks a congested publisher); faults, alerts and the like have several
+ONE_PUBLISHER = frozenset({"frame", "state", "detections", "clock", "truth", "telemetry", "command"})
+
 # Queryables (request/reply) and liveliness tokens, also namespaced by rig.
 QUERY_SUPERVISOR = "supervisor/rpc"  # run start/pause/resume/stop/status/eval
 QUERY_LEARNER = "learner/rpc"  # the commands a learner sent, for a supervisor that missed them

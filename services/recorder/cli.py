@@ -82,11 +82,13 @@ def register(app: typer.Typer) -> None:
                     break
             counts = rec.close()
         dropped = {k: v for k, v in rec.dropped.items() if v}
+        lost = {k: v for k, v in rec.lost.items() if v}
         size_mb = path.stat().st_size / 1e6
         minutes = max(time.monotonic() - t0, 1e-3) / 60
-        log.info("recorded %s into %s (%.1f MB, %.1f MB/min%s)%s", json.dumps(counts), path, size_mb,
+        log.info("recorded %s into %s (%.1f MB, %.1f MB/min%s)%s%s", json.dumps(counts), path, size_mb,
                  size_mb / minutes, f", {rec.thinned} frames left out for --frame-hz" if rec.thinned else "",
-                 f"; dropped {json.dumps(dropped)} ({rec.last_error})" if dropped else "")
+                 f"; dropped {json.dumps(dropped)} ({rec.last_error})" if dropped else "",
+                 f"; lost on the way (seq gaps, the bus was congested) {json.dumps(lost)}" if lost else "")
 
     @app.command()
     @common_options

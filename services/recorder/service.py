@@ -6,6 +6,8 @@ they are copied, on a grid of receive times so the rate is kept on average); a w
 and dropped, as everywhere), converts (services/recorder/mcapio.py) and writes,
 so a slow disk or PNG encoding never blocks the bus. ``log_time`` is the
 receive time, ``publish_time`` the message's own stamp, ``sequence`` its seq.
+On a topic with one publisher a gap in the seqs that arrive is counted as lost
+on the way (the bus drops a congested publisher's messages rather than wait).
 
 ``replay``: reads the messages in log-time order and publishes each when its
 log time, relative to the first, has passed (divided by ``speed``), with its
@@ -23,7 +25,7 @@ from pathlib import Path
 import msgspec
 
 from services.recorder import mcapio
-from shared.topics import TOPICS, topic
+from shared.topics import ONE_PUBLISHER, TOPICS, topic
 
 log = logging.getLogger("softstewart.recorder")
 
@@ -76,6 +78,33 @@ class Thinner:
         return True
 
 
+class SeqGaps:
+    """Counts the messages of one publisher that never arrived, from the gaps in the seqs that did.
+
+    ``skipped``: messages that arrived since the last one seen but were left out before their seq was
+    read (thinned frames), so not lost. A seq at or below the last one is a publisher that started
+    again (its seq counts from 1): nothing is counted lost across it.
+    """
+
+    def __init__(self):
+        self.last: int | None = None
+        self.lost = 0
+
+    def see(self, seq: int, skipped: int = 0) -> None:
+        if self.last is not None and seq > self.last:
+            self.lost += max(0, seq - self.last - 1 - skipped)
+        self.last = seq
+
+
+def seq_reader(msg_type: type[msgspec.Struct]) -> msgspec.msgpack.Decoder:
+    """Decodes only the tag and ``seq`` of a ``msg_type`` payload (array-like: the fields before
+    ``seq`` are left raw, the rest unread), so a camera frame's pixels are not copied for it."""
+    fields = msg_type.__struct_fields__
+    head = msgspec.defstruct(f"{msg_type.__name__}Seq", [("tag", str)] + [
+        (f"f{i}", msgspec.Raw) for i in range(fields.index("seq"))] + [("seq", int)], array_like=True)
+    return msgspec.msgpack.Decoder(head)
+
+
 class Recorder:
     def __init__(self, session, rig: str, names: list[str], path: Path, frame_format: str = "raw",
                  frame_hz: float = 0.0, clock=time.time_ns):
@@ -102,6 +131,9 @@ class Recorder:
             self.channels[n] = self.writer.register_channel(topic(n).key(rig), mcapio.ENCODING, sid, {"topic": n})
         self.counts = {n: 0 for n in self.names}
         self.dropped = {n: 0 for n in self.names}  # undecodable, or the queue was full
+        self._gaps = {n: SeqGaps() for n in self.names if n in ONE_PUBLISHER}
+        self._seq_readers = {n: seq_reader(topic(n).type) for n in self._gaps}
+        self._thinned_at_last = 0  # the thinner's count when the last frame was kept
         self.last_error = ""
         self._q: queue.Queue = queue.Queue()
         self._queued = 0  # payload bytes in the queue
@@ -117,6 +149,17 @@ class Recorder:
             if name == "frame" and not self._thinner.keep(t_ns):
                 return
             raw = sample.payload.to_bytes()
+            gaps = self._gaps.get(name)
+            if gaps is not None:
+                try:
+                    seq = self._seq_readers[name].decode(raw).seq
+                except (msgspec.DecodeError, ValueError):
+                    seq = None  # undecodable: the writer counts it as dropped
+                if seq is not None:
+                    skipped = 0
+                    if name == "frame":
+                        skipped, self._thinned_at_last = self.thinned - self._thinned_at_last, self.thinned
+                    gaps.see(seq, skipped)
             with self._qlock:
                 if self._queued + len(raw) > QUEUE_BYTES:
                     self.dropped[name] += 1
@@ -144,6 +187,11 @@ class Recorder:
             self.writer.add_message(self.channels[name], log_time=t_ns, data=data,
                                     publish_time=msg.stamp_ns or t_ns, sequence=msg.seq & 0xFFFFFFFF)
             self.counts[name] += 1
+
+    @property
+    def lost(self) -> dict[str, int]:
+        """Per topic with one publisher, the messages that never reached the recorder (seq gaps)."""
+        return {n: g.lost for n, g in self._gaps.items()}
 
     @property
     def thinned(self) -> int:

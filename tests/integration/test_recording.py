@@ -4,7 +4,7 @@ Live: router, sim, perception and actuation, the puck rolled by a few tilt
 commands, recorded for a few seconds. Every topic must be a channel with its
 schema, and each single-publisher topic's sequence numbers must run without a
 gap (every published message was written), but for frames the recorder says it
-dropped (its writer fell behind). The recorded frames must give perception's
+dropped (its writer fell behind) or lost on the way (seq gaps where it arrived). The recorded frames must give perception's
 estimator the recorded states exactly, and replayed on a fresh router they must
 drive a fresh perception to the same puck and plate.
 """
@@ -24,7 +24,6 @@ from tests.procs import free_port, wait_port
 pytestmark = [pytest.mark.timeout(200)]
 
 RECORD_S = 4.0
-SINGLE_PUBLISHER = ("frame", "state", "detections", "clock", "truth", "telemetry", "command")
 
 
 def test_record_reads_back_with_schemas_and_counts_and_replay_gives_the_same_states(router, procs, tmp_path):
@@ -33,6 +32,7 @@ def test_record_reads_back_with_schemas_and_counts_and_replay_gives_the_same_sta
     from services.recorder.mcapio import decode
     from shared import schemas as s
     from shared.bus import Publisher, Subscriber, alive_services, open_session
+    from shared.topics import ONE_PUBLISHER
 
     # the base tag is measured on every frame, not every n-th, so that a fresh perception's estimate
     # does not depend on which frame its count started at
@@ -89,18 +89,20 @@ def test_record_reads_back_with_schemas_and_counts_and_replay_gives_the_same_sta
             seqs.setdefault(name, []).append(m.sequence)  # the message's seq (a frame record has no field for it)
             recorded.setdefault(name, []).append(msg)
     # every message published while it listened was written, or (frames, when the writer falls behind on a
-    # starved machine) dropped and counted in the recorder's last line; a few frames may also be lost on the
-    # way, since the bus drops rather than blocks a congested publisher (148 MB in 4 s: 2 of 174 on a Zen 1)
+    # starved machine) dropped, or lost on the way (the bus drops rather than blocks a congested publisher:
+    # 2 of 174 frames on a Zen 1), each counted in the recorder's last line
     m = re.search(r"dropped (\{.*?\})", rec.output())
     dropped = json.loads(m.group(1)) if m else {}
-    assert set(dropped) <= {"frame"}, rec.output()
-    for name in SINGLE_PUBLISHER:
+    m = re.search(r"lost on the way \(seq gaps, the bus was congested\) (\{.*?\})", rec.output())
+    lost = json.loads(m.group(1)) if m else {}
+    assert set(dropped) <= {"frame"} and set(lost) <= {"frame"}, rec.output()
+    for name in sorted(ONE_PUBLISHER):
         got = sorted(seqs.get(name, []))
         assert len(got) == counts.get(chans[name].id, 0), name
         assert got and len(set(got)) == len(got), name
         gaps = (got[-1] - got[0] + 1) - len(got)
-        in_transit = 0.05 * len(got) if name == "frame" else 0
-        assert gaps <= dropped.get(name, 0) + in_transit, f"{name}: {gaps} messages neither written nor counted as dropped"
+        assert gaps <= dropped.get(name, 0) + lost.get(name, 0), f"{name}: {gaps} missing, {rec.output()}"
+    assert lost.get("frame", 0) <= 0.1 * len(seqs["frame"]), lost
     assert dropped.get("frame", 0) <= 0.5 * len(seqs["frame"]), dropped
     assert len(seqs["frame"]) >= 30 * RECORD_S * 0.5  # the sim renders at 60 Hz
     moving = [math.hypot(*m.puck_vel_mps) for m in recorded["state"] if m.puck_valid]

@@ -117,3 +117,65 @@ def test_a_recording_thinned_to_10_hz_keeps_10_of_the_sims_60_frames_a_second_wh
     assert all(Thinner(0).keep(x) for x in t[:10])
     with pytest.raises(ValueError, match="frame rate"):
         Thinner(-1)
+
+
+@pytest.mark.parametrize("name", sorted(TOPICS))
+def test_the_recorder_reads_a_messages_seq_without_the_rest_of_it(name):
+    import msgspec
+
+    from services.recorder.service import seq_reader
+
+    msg = SAMPLES.get(name) or TOPICS[name].type()
+    if name == "frame":  # its pixels come before seq
+        msg = s.Frame(width=40, height=25, encoding="mono8", data=bytes(range(250)) * 4)
+    msg = msgspec.structs.replace(msg, seq=12_345)
+    assert seq_reader(TOPICS[name].type).decode(msgspec.msgpack.encode(msg)).seq == 12_345
+
+
+def test_seq_gaps_count_the_messages_that_never_arrived_but_not_thinned_ones_or_a_restart():
+    from services.recorder.service import SeqGaps
+
+    g = SeqGaps()
+    for seq in (5, 6, 9, 10):  # 7 and 8 lost (the first seen may start anywhere)
+        g.see(seq)
+    assert g.lost == 2
+    g.see(14, skipped=2)  # 11-13: two thinned, one lost
+    g.see(1)  # the publisher started again
+    g.see(2)
+    assert g.lost == 3
+
+
+def test_the_recorder_counts_frames_lost_on_the_way_apart_from_those_it_thinned_or_dropped(tmp_path):
+    import msgspec
+
+    from services.recorder import service
+    from services.recorder.service import Recorder
+
+    class Sample:
+        def __init__(self, raw):
+            self.payload = type("Payload", (), {"to_bytes": lambda _self: raw})()
+
+    class Session:  # hands the recorder's subscriber callbacks to the test
+        handlers: dict = {}
+
+        def declare_subscriber(self, key, handler):
+            self.handlers[key.rsplit("/", 1)[-1]] = handler
+            return type("Sub", (), {"undeclare": lambda _self: None})()
+
+    now = [0]
+    sess = Session()
+    rec = Recorder(sess, "sim", ["frame", "fault"], tmp_path / "r.mcap", frame_hz=30.0, clock=lambda: now[0])
+    enc = msgspec.msgpack.Encoder()
+    frame = s.Frame(width=4, height=2, data=bytes(8))
+    for seq in (1, 2, 3, 4, 7, 8, 9, 10, 11, 12):  # 60 Hz; 5 and 6 never arrive
+        now[0] = seq * 16_666_667
+        sess.handlers["frame"](Sample(enc.encode(msgspec.structs.replace(frame, seq=seq))))
+    now[0] = 10**9  # past the thinning grid: kept, then found undecodable
+    sess.handlers["frame"](Sample(b"\x93not a frame"))
+    for seq in (1, 5):  # several processes publish faults: their seq gaps are not losses
+        sess.handlers["fault"](Sample(enc.encode(s.Fault(kind="wear", level=0.5, seq=seq))))
+    counts = rec.close()
+    assert rec.thinned >= 4 and counts["frame"] + rec.thinned == 10 and counts["fault"] == 2
+    assert rec.dropped == {"frame": 1, "fault": 0}
+    assert rec.lost == {"frame": 2}
+    assert "fault" in service.TOPICS and "fault" not in service.ONE_PUBLISHER
