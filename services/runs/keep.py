@@ -37,7 +37,15 @@ import numpy as np
 from shared import rundir
 
 #: the files of a run kept as they are (the training log is kept compacted, as ``rundir.METRICS_GZ``)
-AS_IS = (rundir.CONFIG, rundir.SUMMARY, rundir.EVAL, rundir.EVAL_TRAJ)
+AS_IS = (rundir.CONFIG, rundir.EVAL, rundir.EVAL_TRAJ)
+# keys of a summary.json that name the machine it was written on (runs trained before the trainer left
+# them out): a kept copy, committed to git, goes without them
+MACHINE_KEYS = ("run_dir",)
+
+
+def kept_form(summary: dict) -> dict:
+    """``summary`` as a kept copy holds it: without ``MACHINE_KEYS``."""
+    return {k: v for k, v in summary.items() if k not in MACHINE_KEYS}
 #: at most this many rows in a kept training log (see ``block_steps``)
 MAX_ROWS = 10_000
 
@@ -99,7 +107,7 @@ def usable(summary: dict | None, steps: int) -> bool:
 def kept_summary(dest: Path) -> dict | None:
     """The summary of the complete kept copy at ``dest``, or None (none there, or a file missing)."""
     dest = Path(dest)
-    if not all((dest / name).is_file() for name in (*AS_IS, rundir.METRICS_GZ)):
+    if not all((dest / name).is_file() for name in (*AS_IS, rundir.SUMMARY, rundir.METRICS_GZ)):
         return None
     try:
         return json.loads((dest / rundir.SUMMARY).read_text())
@@ -142,9 +150,11 @@ def keep_run(run_dir: Path, dest: Path) -> Path:
     def fill(tmp: Path) -> None:
         for name in AS_IS:
             rundir.atomic_write(tmp / name, (src / name).read_bytes())
+        summary = json.loads((src / rundir.SUMMARY).read_text())
+        rundir.write_json(tmp / rundir.SUMMARY, kept_form(summary))
         if (src / rundir.METRICS).is_file():
             rows = rundir.read_jsonl(src / rundir.METRICS)
-            steps = json.loads((src / rundir.SUMMARY).read_text())["steps"]
+            steps = summary["steps"]
             rundir.write_jsonl_gz(tmp / rundir.METRICS_GZ,
                                   compact(rows, _position_terms(src, rows), block_steps(steps)))
         else:  # a run restored from a kept copy: its log is compact already
@@ -158,7 +168,7 @@ def restore_run(kept: Path, run_dir: Path) -> Path:
     src = Path(kept)
 
     def fill(tmp: Path) -> None:
-        for name in (*AS_IS, rundir.METRICS_GZ):
+        for name in (*AS_IS, rundir.SUMMARY, rundir.METRICS_GZ):
             rundir.atomic_write(tmp / name, (src / name).read_bytes())
 
     return _copy_into(run_dir, fill)
@@ -269,9 +279,9 @@ def unpark_run(parked: Path, run_dir: Path) -> int:
 
 
 def same(run_dir: Path, dest: Path) -> bool:
-    """Whether ``dest`` already keeps this very run (the same summary, byte for byte)."""
+    """Whether ``dest`` already keeps this very run (the same summary, as a kept copy holds it)."""
+    kept = kept_summary(dest)
     try:
-        return (Path(run_dir) / rundir.SUMMARY).read_bytes() == (Path(dest) / rundir.SUMMARY).read_bytes() \
-            and kept_summary(dest) is not None
-    except OSError:
+        return kept is not None and kept_form(json.loads((Path(run_dir) / rundir.SUMMARY).read_text())) == kept
+    except (OSError, json.JSONDecodeError):
         return False

@@ -572,7 +572,7 @@ class Trainer:
             "fault": self.cfg.supervisor.fault_kind if self.fault_injected else None,
             "disk_pauses": self.disk_pauses,
             "disk_wait_s": round(self.disk_wait_s, 3),
-            "run_dir": str(self.run_dir),
         }
+        # the file is in the run directory, so its path (this machine's) stays out of it and of kept copies
         self._written("summary.json", lambda: rundir.write_json(self.run_dir / rundir.SUMMARY, summary))
-        return summary
+        return {**summary, "run_dir": str(self.run_dir)}

@@ -79,6 +79,8 @@ def test_reproduce_runs_two_cells_writes_the_page_and_skips_finished_runs(tmp_pa
     kept = results / "runs" / "reproduce"
     for c in ("center-mppi", "arbitrary-sac"):
         assert sorted(p.name for p in (kept / "recommended" / c / "s0").iterdir()) == KEPT_FILES
+        for d in (kept, sweep):  # nor a path of this machine in the summaries committed
+            assert str(tmp_path) not in (d / "recommended" / c / "s0" / "summary.json").read_text()
     # a later session: a fresh sweep folder, the same kept runs; nothing is trained and the page is the same
     fresh = [a if a != str(sweep) else str(tmp_path / "fresh") for a in args]
     r = run_cli(*fresh, "--dry-run", timeout=60, env=env)

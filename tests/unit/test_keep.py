@@ -32,8 +32,8 @@ def _finished_run(path, steps, cfg=None, seed=0):
     (path / rundir.CHECKPOINTS / "ckpt-000000010").mkdir(parents=True)
     (path / rundir.CHECKPOINTS / "ckpt-000000010" / rundir.AGENT_FILE).write_bytes(b"x" * 1000)
     ev = json.loads((path / rundir.EVAL).read_text())
-    rundir.write_json(path / rundir.SUMMARY, {"steps": steps, "seed": seed, "eval": ev})
-    return path
+    rundir.write_json(path / rundir.SUMMARY, {"steps": steps, "seed": seed, "eval": ev, "run_dir": str(path)})
+    return path  # (a summary.json as the trainer wrote it before it left its run_dir out)
 
 
 def test_a_kept_long_run_is_small_and_draws_the_same_curves(tmp_path):
@@ -42,10 +42,15 @@ def test_a_kept_long_run_is_small_and_draws_the_same_curves(tmp_path):
 
     src = _finished_run(tmp_path / "run", 100_000)
     dest = kp.keep_run(src, tmp_path / "kept" / "recommended" / "center-mppi" / "s0")
-    assert sorted(p.name for p in dest.iterdir()) == sorted([*kp.AS_IS, rundir.METRICS_GZ])  # no checkpoints
-    assert (dest / rundir.METRICS_GZ).stat().st_size < 200_000
+    assert sorted(p.name for p in dest.iterdir()) == sorted([*kp.AS_IS, rundir.SUMMARY, rundir.METRICS_GZ])
+    assert (dest / rundir.METRICS_GZ).stat().st_size < 200_000  # and no checkpoints
     for name in kp.AS_IS:
         assert (dest / name).read_bytes() == (src / name).read_bytes()
+    # the summary as it was, but for the path of the machine that trained it (kept copies go into git)
+    summary = json.loads((src / rundir.SUMMARY).read_text())
+    assert str(tmp_path) not in (dest / rundir.SUMMARY).read_text()
+    assert json.loads((dest / rundir.SUMMARY).read_text()) == {k: summary[k] for k in ("steps", "seed", "eval")}
+    assert kp.same(src, dest)  # so a later sweep does not keep it again
     assert not list(dest.parent.glob(".tmp-*"))
 
     full, kept = _load_run(src), _load_run(dest)
@@ -106,7 +111,7 @@ def test_a_later_sweep_restores_kept_runs_of_its_length_and_trains_the_rest(tmp_
     for run in runs[:2]:
         s2.restore(run)
         assert sw.inspect(run, fresh) == "done"
-        assert (run.dir(fresh) / rundir.SUMMARY).read_bytes() == (run.dir(first) / rundir.SUMMARY).read_bytes()
+        assert kp.same(run.dir(first), run.dir(fresh))  # the summary kept, as trained
     assert sw.run_commits(fresh) == {runs[0].key: ["abc123"]}  # the record still says which code trained it
     assert [state for _, state, _ in s2.plan()] == ["done", "done", "fresh"]
 
@@ -127,7 +132,8 @@ def test_git_does_not_ignore_the_kept_runs():
         pytest.skip("no git")
     repo = Path(sw.REPO)
     kept = (results.RESULTS / "runs" / "reproduce" / "recommended" / "center-mppi" / "s0").relative_to(repo)
-    paths = [str(kept / name) for name in (*kp.AS_IS, rundir.METRICS_GZ)] + [str(kept.parents[2] / sw.SWEEP_FILE)]
+    paths = [str(kept / name) for name in (*kp.AS_IS, rundir.SUMMARY, rundir.METRICS_GZ)] + [
+        str(kept.parents[2] / sw.SWEEP_FILE)]
     r = subprocess.run(["git", "check-ignore", *paths], cwd=repo, capture_output=True, text=True, timeout=30)
     if r.returncode == 128:
         pytest.skip(f"not a git checkout: {r.stderr.strip()}")
@@ -266,3 +272,13 @@ def test_a_variant_is_covered_on_the_cells_it_ran_not_on_every_cell(tmp_path):
     _finished_run(rp.plan_runs(["rec-paper-k"], ["center-mppi"], [2], steps=50)[0].dir(sweep), 50, seed=2)
     assert sw.cover_command(sw.covering([sweep], [], steps=50)[1], []) == [
         "softstewart reproduce --cells center-mppi,fault-buckle-mppi --configs rec-paper-k,rec-no-bursts --seeds 0-2"]
+
+
+def test_the_committed_kept_runs_name_no_path_of_the_machine_that_trained_them():
+    from bench import results
+
+    summaries = sorted((results.RESULTS / "runs").rglob(rundir.SUMMARY))
+    assert summaries, "no kept runs committed"
+    for p in summaries:
+        text = p.read_text()
+        assert not set(json.loads(text)) & set(kp.MACHINE_KEYS) and '"/' not in text, p
