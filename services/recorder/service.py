@@ -34,6 +34,10 @@ log = logging.getLogger("softstewart.recorder")
 QUEUE_BYTES = 64 << 20
 
 
+# at a stop, the writer writes what is queued for at most this long and counts the rest as dropped: a
+# starved recorder (niced, on a busy host) still finishes its file before the launcher's SIGKILL (10 s)
+DRAIN_S = 5.0
+
 ZSTD_LEVEL = 1  # halves the recorder's CPU on camera frames against level 3, for about a quarter more bytes
 
 
@@ -139,6 +143,7 @@ class Recorder:
         self._queued = 0  # payload bytes in the queue
         self._qlock = threading.Lock()
         self._decoders = {n: msgspec.msgpack.Decoder(topic(n).type) for n in self.names}
+        self._drain_until: float | None = None  # set at close: monotonic time past which the queue is dropped
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
         self._subs = [session.declare_subscriber(topic(n).key(rig), self._handler(n)) for n in self.names]
@@ -177,6 +182,10 @@ class Recorder:
             name, t_ns, raw = item
             with self._qlock:
                 self._queued -= len(raw)
+            if self._drain_until is not None and time.monotonic() > self._drain_until:
+                self.dropped[name] += 1  # stopping, and out of time for the rest of the queue
+                self.last_error = f"stopped with messages still queued (more than {DRAIN_S:g} s of writing)"
+                continue
             try:
                 msg = self._decoders[name].decode(raw)
                 data = mcapio.encode(name, msg, self.frame_format)
@@ -198,13 +207,15 @@ class Recorder:
         """Camera frames left out to keep ``frame_hz``."""
         return self._thinner.thinned
 
-    def close(self) -> dict[str, int]:
-        """Stop listening, write what is queued, finish the file; the per-topic counts written."""
+    def close(self, drain_s: float = DRAIN_S) -> dict[str, int]:
+        """Stop listening, write what is queued (for at most ``drain_s``; the rest is counted as dropped),
+        finish the file; the per-topic counts written."""
         for sub in self._subs:
             try:
                 sub.undeclare()
             except Exception:
                 pass
+        self._drain_until = time.monotonic() + drain_s
         self._q.put(None)
         self._thread.join()
         self.writer.finish()

@@ -145,37 +145,68 @@ def test_seq_gaps_count_the_messages_that_never_arrived_but_not_thinned_ones_or_
     assert g.lost == 3
 
 
+class _Sample:
+    def __init__(self, raw):
+        self.payload = type("Payload", (), {"to_bytes": lambda _self: raw})()
+
+
+class _Session:
+    """Hands a recorder's subscriber callbacks to the test, by topic (no bus)."""
+
+    def __init__(self):
+        self.handlers = {}
+
+    def declare_subscriber(self, key, handler):
+        self.handlers[key.rsplit("/", 1)[-1]] = handler
+        return type("Sub", (), {"undeclare": lambda _self: None})()
+
+
 def test_the_recorder_counts_frames_lost_on_the_way_apart_from_those_it_thinned_or_dropped(tmp_path):
     import msgspec
 
     from services.recorder import service
     from services.recorder.service import Recorder
 
-    class Sample:
-        def __init__(self, raw):
-            self.payload = type("Payload", (), {"to_bytes": lambda _self: raw})()
-
-    class Session:  # hands the recorder's subscriber callbacks to the test
-        handlers: dict = {}
-
-        def declare_subscriber(self, key, handler):
-            self.handlers[key.rsplit("/", 1)[-1]] = handler
-            return type("Sub", (), {"undeclare": lambda _self: None})()
-
     now = [0]
-    sess = Session()
+    sess = _Session()
     rec = Recorder(sess, "sim", ["frame", "fault"], tmp_path / "r.mcap", frame_hz=30.0, clock=lambda: now[0])
     enc = msgspec.msgpack.Encoder()
     frame = s.Frame(width=4, height=2, data=bytes(8))
     for seq in (1, 2, 3, 4, 7, 8, 9, 10, 11, 12):  # 60 Hz; 5 and 6 never arrive
         now[0] = seq * 16_666_667
-        sess.handlers["frame"](Sample(enc.encode(msgspec.structs.replace(frame, seq=seq))))
+        sess.handlers["frame"](_Sample(enc.encode(msgspec.structs.replace(frame, seq=seq))))
     now[0] = 10**9  # past the thinning grid: kept, then found undecodable
-    sess.handlers["frame"](Sample(b"\x93not a frame"))
+    sess.handlers["frame"](_Sample(b"\x93not a frame"))
     for seq in (1, 5):  # several processes publish faults: their seq gaps are not losses
-        sess.handlers["fault"](Sample(enc.encode(s.Fault(kind="wear", level=0.5, seq=seq))))
+        sess.handlers["fault"](_Sample(enc.encode(s.Fault(kind="wear", level=0.5, seq=seq))))
     counts = rec.close()
     assert rec.thinned >= 4 and counts["frame"] + rec.thinned == 10 and counts["fault"] == 2
     assert rec.dropped == {"frame": 1, "fault": 0}
     assert rec.lost == {"frame": 2}
     assert "fault" in service.TOPICS and "fault" not in service.ONE_PUBLISHER
+
+
+def test_a_stopped_recorder_finishes_its_file_in_time_even_with_frames_still_queued(tmp_path, monkeypatch):
+    import time
+
+    import msgspec
+    from mcap.reader import make_reader
+
+    from services.recorder import service
+    from services.recorder.service import Recorder
+
+    real = mcapio.encode
+    monkeypatch.setattr(mcapio, "encode", lambda *a: (time.sleep(0.1), real(*a))[1])  # a starved writer
+    sess = _Session()
+    rec = Recorder(sess, "sim", ["frame"], tmp_path / "r.mcap")
+    frame = s.Frame(width=4, height=2, data=bytes(8))
+    for seq in range(1, 41):
+        sess.handlers["frame"](_Sample(msgspec.msgpack.encode(msgspec.structs.replace(frame, seq=seq))))
+    t0 = time.monotonic()
+    counts = rec.close(drain_s=0.5)
+    assert time.monotonic() - t0 < 2.0  # not the 4 s the queue would take
+    assert 0 < counts["frame"] < 40 and counts["frame"] + rec.dropped["frame"] == 40
+    assert "still queued" in rec.last_error and service.DRAIN_S < 10  # the launcher's SIGKILL comes at 10 s
+    with open(tmp_path / "r.mcap", "rb") as f:  # a whole file: its summary is there
+        summary = make_reader(f).get_summary()
+    assert sum(summary.statistics.channel_message_counts.values()) == counts["frame"]
