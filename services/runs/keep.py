@@ -3,8 +3,9 @@
 Sessions of this project run on fresh machines and only what is committed to
 git survives them, while a full sweep takes longer than one session. So
 ``softstewart reproduce`` copies each finished run to ``KEEP/<run key>/``
-(default ``docs/results/runs/<record>/``): its config.toml, summary.json,
-eval.json and eval_traj.npz as they are, and ``metrics.jsonl.gz``, the
+(default ``docs/results/runs/<record>/``): its config.toml, eval.json and
+eval_traj.npz as they are, its summary.json but for the path of the machine
+that trained it (``kept_form``), and ``metrics.jsonl.gz``, the
 training log reduced to what the report and the figures read (``compact``).
 Checkpoints, transitions and logs are left behind, so a kept run can be
 reported on and counted in the tables but not trained further. A later sweep
@@ -36,7 +37,8 @@ import numpy as np
 
 from shared import rundir
 
-#: the files of a run kept as they are (the training log is kept compacted, as ``rundir.METRICS_GZ``)
+#: the files of a run kept as they are (the training log is kept compacted, as ``rundir.METRICS_GZ``;
+#: the summary as ``kept_form``)
 AS_IS = (rundir.CONFIG, rundir.EVAL, rundir.EVAL_TRAJ)
 # keys of a summary.json that name the machine it was written on (runs trained before the trainer left
 # them out): a kept copy, committed to git, goes without them
@@ -46,6 +48,8 @@ MACHINE_KEYS = ("run_dir",)
 def kept_form(summary: dict) -> dict:
     """``summary`` as a kept copy holds it: without ``MACHINE_KEYS``."""
     return {k: v for k, v in summary.items() if k not in MACHINE_KEYS}
+
+
 #: at most this many rows in a kept training log (see ``block_steps``)
 MAX_ROWS = 10_000
 
