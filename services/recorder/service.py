@@ -85,8 +85,8 @@ class Thinner:
 class SeqGaps:
     """Counts the messages of one publisher that never arrived, from the gaps in the seqs that did.
 
-    ``skipped``: messages that arrived since the last one seen but were left out before their seq was
-    read (thinned frames), so not lost. A seq at or below the last one is a publisher that started
+    ``skipped``: messages that arrived since the last one seen but were not written (thinned, dropped,
+    unreadable), so not lost. A seq at or below the last one is a publisher that started
     again (its seq counts from 1): nothing is counted lost across it.
     """
 
@@ -98,15 +98,6 @@ class SeqGaps:
         if self.last is not None and seq > self.last:
             self.lost += max(0, seq - self.last - 1 - skipped)
         self.last = seq
-
-
-def seq_reader(msg_type: type[msgspec.Struct]) -> msgspec.msgpack.Decoder:
-    """Decodes only the tag and ``seq`` of a ``msg_type`` payload (array-like: the fields before
-    ``seq`` are left raw, the rest unread), so a camera frame's pixels are not copied for it."""
-    fields = msg_type.__struct_fields__
-    head = msgspec.defstruct(f"{msg_type.__name__}Seq", [("tag", str)] + [
-        (f"f{i}", msgspec.Raw) for i in range(fields.index("seq"))] + [("seq", int)], array_like=True)
-    return msgspec.msgpack.Decoder(head)
 
 
 class Recorder:
@@ -136,8 +127,7 @@ class Recorder:
         self.counts = {n: 0 for n in self.names}
         self.dropped = {n: 0 for n in self.names}  # undecodable, or the queue was full
         self._gaps = {n: SeqGaps() for n in self.names if n in ONE_PUBLISHER}
-        self._seq_readers = {n: seq_reader(topic(n).type) for n in self._gaps}
-        self._thinned_at_last = 0  # the thinner's count when the last frame was kept
+        self._skipped = {n: 0 for n in self.names}  # arrived but not queued (thinned, queue full) since the last
         self.last_error = ""
         self._q: queue.Queue = queue.Queue()
         self._queued = 0  # payload bytes in the queue
@@ -152,34 +142,27 @@ class Recorder:
         def handle(sample) -> None:
             t_ns = self._clock()
             if name == "frame" and not self._thinner.keep(t_ns):
+                self._skipped[name] += 1
                 return
             raw = sample.payload.to_bytes()
-            gaps = self._gaps.get(name)
-            if gaps is not None:
-                try:
-                    seq = self._seq_readers[name].decode(raw).seq
-                except (msgspec.DecodeError, ValueError):
-                    seq = None  # undecodable: the writer counts it as dropped
-                if seq is not None:
-                    skipped = 0
-                    if name == "frame":
-                        skipped, self._thinned_at_last = self.thinned - self._thinned_at_last, self.thinned
-                    gaps.see(seq, skipped)
             with self._qlock:
                 if self._queued + len(raw) > QUEUE_BYTES:
                     self.dropped[name] += 1
+                    self._skipped[name] += 1
                     return
                 self._queued += len(raw)
-            self._q.put((name, t_ns, raw))
+                skipped, self._skipped[name] = self._skipped[name], 0
+            self._q.put((name, t_ns, raw, skipped))
 
         return handle
 
     def _write_loop(self) -> None:
+        undecoded = {n: 0 for n in self.names}  # arrived but unreadable since the last written: not lost
         while True:
             item = self._q.get()
             if item is None:
                 return
-            name, t_ns, raw = item
+            name, t_ns, raw, skipped = item
             with self._qlock:
                 self._queued -= len(raw)
             if self._drain_until is not None and time.monotonic() > self._drain_until:
@@ -192,7 +175,11 @@ class Recorder:
             except (msgspec.DecodeError, ValueError, TypeError) as e:
                 self.dropped[name] += 1
                 self.last_error = f"{name}: {e}"
+                undecoded[name] += 1 + skipped
                 continue
+            if name in self._gaps:  # the seq is read here, off the bus's thread, from the message decoded anyway
+                self._gaps[name].see(msg.seq, skipped + undecoded[name])
+                undecoded[name] = 0
             self.writer.add_message(self.channels[name], log_time=t_ns, data=data,
                                     publish_time=msg.stamp_ns or t_ns, sequence=msg.seq & 0xFFFFFFFF)
             self.counts[name] += 1

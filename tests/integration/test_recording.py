@@ -4,9 +4,10 @@ Live: router, sim, perception and actuation, the puck rolled by a few tilt
 commands, recorded for a few seconds. Every topic must be a channel with its
 schema, and each single-publisher topic's sequence numbers must run without a
 gap (every published message was written), but for frames the recorder says it
-dropped (its writer fell behind) or lost on the way (seq gaps where it arrived). The recorded frames must give perception's
-estimator the recorded states exactly, and replayed on a fresh router they must
-drive a fresh perception to the same puck and plate.
+dropped (its writer fell behind) or lost on the way (seq gaps where they arrived).
+The recorded frames must give perception's estimator the recorded states
+exactly, and replayed on a fresh router they must drive a fresh perception to
+the same puck and plate.
 """
 
 from __future__ import annotations

@@ -119,19 +119,6 @@ def test_a_recording_thinned_to_10_hz_keeps_10_of_the_sims_60_frames_a_second_wh
         Thinner(-1)
 
 
-@pytest.mark.parametrize("name", sorted(TOPICS))
-def test_the_recorder_reads_a_messages_seq_without_the_rest_of_it(name):
-    import msgspec
-
-    from services.recorder.service import seq_reader
-
-    msg = SAMPLES.get(name) or TOPICS[name].type()
-    if name == "frame":  # its pixels come before seq
-        msg = s.Frame(width=40, height=25, encoding="mono8", data=bytes(range(250)) * 4)
-    msg = msgspec.structs.replace(msg, seq=12_345)
-    assert seq_reader(TOPICS[name].type).decode(msgspec.msgpack.encode(msg)).seq == 12_345
-
-
 def test_seq_gaps_count_the_messages_that_never_arrived_but_not_thinned_ones_or_a_restart():
     from services.recorder.service import SeqGaps
 
