@@ -427,7 +427,8 @@ def _like(a: Cell, b: Cell) -> bool:
 
 
 def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]],
-                 started: dict[str, tuple[int, float]]) -> tuple[float, list[Run]]:
+                 started: dict[str, tuple[int, float]], machines: dict[str, list[str]] | None = None,
+                 here: str | None = None) -> tuple[float, list[Run]]:
     """The compute (s) the unfinished ``runs`` still need, and those with no estimate yet.
 
     A run's training time a step is the first there is of: its own so far (``started``: the step and
@@ -435,17 +436,24 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
     their summaries, by configuration and cell), its cell's started runs', then the same two of the
     configuration's like cells (``_like``; a variant's: also those of the configuration it costs like,
     ``costs_like``); its evaluation costs what its cell's finished runs' did, else a like cell's. The
-    figures are the machines' that trained those runs.
+    figures are the machines' that trained those runs; where ``machines`` (the CPUs that trained each run,
+    by key) and ``here`` (this CPU) are given, the cell's and then the like cells' runs trained on this
+    CPU alone come first, since the CPUs of this project's machines train at rates far apart.
     """
 
     def cell(key: str) -> tuple[str, str]:
         config, name, _ = key.split("/")
         return config, name
 
-    def rate(match) -> float | None:
+    def ours(key: str) -> bool:
+        return (machines or {}).get(key) == [here]
+
+    def rate(match, only_here: bool = False) -> float | None:
         done = [s["train_wall_s"] / s["steps"] for k, ss in finished.items() if match(*k)
-                for s in ss if s.get("train_wall_s") and s.get("steps")]
-        return _mean(done) if done else _mean([w / n for k, (n, w) in started.items() if n > 0 and match(*cell(k))])
+                for s in ss if s.get("train_wall_s") and s.get("steps")
+                and (not only_here or ours(f"{k[0]}/{k[1]}/s{s.get('seed')}"))]
+        return _mean(done) if done else _mean([w / n for k, (n, w) in started.items() if n > 0
+                                               and match(*cell(k)) and (not only_here or ours(k))])
 
     total, unknown = 0.0, []
     for run in runs:
@@ -456,9 +464,10 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
             return c in (run.config, costs_like(run.config)) and n in CELLS and _like(CELLS[n], run.cell)
 
         step, wall = started.get(run.key, (0, 0.0))
-        per_step = wall / step if step > 0 else rate(same)
-        if per_step is None:
-            per_step = rate(like)
+        per_step = wall / step if step > 0 else None
+        for match, only_here in ((same, True), (like, True), (same, False), (like, False)):
+            if per_step is None and (here is not None or not only_here):
+                per_step = rate(match, only_here)
         if per_step is None:
             unknown.append(run)
             continue

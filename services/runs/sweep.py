@@ -422,7 +422,8 @@ class Sweep:
     def compute_left(self, left: list[rp.Run]) -> tuple[float, list[rp.Run]]:
         """The compute (s) the unfinished runs ``left`` still need (``reproduce.compute_left``), from every
         run of the sweep and keep folders, of any length: the finished ones' summaries, the others'
-        newest checkpoints (here or parked); and those with no estimate yet."""
+        newest checkpoints (here or parked), with the CPUs ``sweep.json`` says trained them, so that rates
+        measured on this CPU come first; and those with no estimate yet."""
         started: dict[str, tuple[int, float]] = {}
         finished: dict[tuple[str, str], dict[str, dict]] = {}
         for base in (self.sweep, self.keep):  # the sweep's own copy of a run first
@@ -437,7 +438,14 @@ class Sweep:
                 elif (got := kp.checkpoint_progress(d)) is not None:
                     key = f"{config}/{cell}/{seed}"
                     started[key] = max(started.get(key, got), got)
-        return rp.compute_left(left, {k: list(v.values()) for k, v in finished.items()}, started)
+        from bench.procstat import cpu_model
+
+        machines: dict[str, list[str]] = {}
+        for base in (self.keep, self.sweep):
+            for key, cpus in (run_commits(base, "machines") if base is not None else {}).items():
+                machines[key] = list(dict.fromkeys(machines.get(key, []) + cpus))
+        return rp.compute_left(left, {k: list(v.values()) for k, v in finished.items()}, started, machines,
+                               cpu_model())
 
     def request_stop(self, *_):
         self._stop.set()
@@ -673,7 +681,8 @@ def left_text(seconds: float, unknown: list[rp.Run], n: int) -> str:
     if len(unknown) >= n:
         return " No estimate yet of the compute they need: nothing like them has trained in these folders."
     text = (f" They need about {seconds / 3600:,.1f} h of compute more, one run per core (each at its own "
-            "training rate so far, else its cell's or a like cell's, plus their evaluations' time)")
+            "training rate so far, else its cell's or a like cell's, those trained on this CPU first, plus "
+            "their evaluations' time)")
     if unknown:
         cells = sorted({f"`{r.config}/{r.cell.name}`" for r in unknown})
         text += f", not counting {len(unknown)} run(s) of {', '.join(cells)}, like none trained yet"

@@ -361,6 +361,29 @@ def test_the_compute_left_comes_from_each_runs_own_rate_else_its_cells_else_a_li
     assert rp.compute_left([variants["rec-paper-k/fault-cut-mppi/s0"]], done, {})[0] == pytest.approx(2_100.0)
 
 
+def test_the_compute_left_takes_the_rates_of_runs_trained_on_this_cpu_first():
+    runs = {r.key: r for r in rp.plan_runs(["paper"], list(rp.CELLS), [0, 1, 2])}
+    done = {("paper", "arbitrary-maxdiff"): [{"seed": 0, "steps": 100_000, "train_wall_s": 7_000.0,
+                                              "eval_wall_s": 700.0}],
+            ("paper", "arbitrary-mppi"): [{"seed": 0, "steps": 100_000, "train_wall_s": 8_000.0,
+                                           "eval_wall_s": 800.0}]}
+    started = {"paper/arbitrary-maxdiff/s1": (50_000, 12_000.0),  # 0.24 s a step, here
+               "paper/arbitrary-mppi/s1": (10_000, 2_000.0)}  # 0.2 s a step, resumed here from elsewhere
+    fast, slow = "AMD EPYC (family 25, model 1)", "AMD EPYC (family 23, model 1)"
+    machines = {"paper/arbitrary-maxdiff/s0": [fast], "paper/arbitrary-mppi/s0": [fast],
+                "paper/arbitrary-maxdiff/s1": [slow], "paper/arbitrary-mppi/s1": [fast, slow]}
+    s2 = [runs["paper/arbitrary-maxdiff/s2"]]
+    # on the slow CPU, the cell's run trained here sets the rate, its evaluation the cell's finished one's
+    assert rp.compute_left(s2, done, started, machines, slow)[0] == pytest.approx(0.24 * 100_000 + 700.0)
+    # on the fast CPU, or with no CPU named, the cell's finished run comes first, as before
+    assert rp.compute_left(s2, done, started, machines, fast)[0] == pytest.approx(7_000.0 + 700.0)
+    assert rp.compute_left(s2, done, started)[0] == pytest.approx(7_000.0 + 700.0)
+    # nothing of its cell trained here alone: a like cell's run that was comes before its own cell's elsewhere
+    mppi = [runs["paper/arbitrary-mppi/s2"]]
+    assert rp.compute_left(mppi, done, started, machines, slow)[0] == pytest.approx(0.24 * 100_000 + 800.0)
+    assert rp.compute_left(mppi, done, started, machines, "another CPU")[0] == pytest.approx(8_000.0 + 800.0)
+
+
 def test_the_page_names_the_runs_resumed_on_another_cpu():
     runs = rp.plan_runs(["paper"], ["center-mppi"], [0, 1, 2])
     zen3, zen1 = "AMD EPYC (family 25, model 1)", "AMD EPYC (family 23, model 1)"
