@@ -691,7 +691,7 @@ def left_text(seconds: float, unknown: list[rp.Run], n: int) -> str:
 
 def machines_note(runs: list[rp.Run], machines: dict[str, list[str]]) -> str:
     """Which CPUs trained the runs, and which runs were resumed on another CPU than they started on: their
-    compute adds both machines' wall times, and CPUs of this project's kind train at rates up to 2x apart."""
+    compute adds both machines' wall times, and CPUs of this project's kind train at rates far apart."""
     on: dict[str, int] = {}
     mixed = []
     for run in runs:
