@@ -437,8 +437,8 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
     configuration's like cells (``_like``; a variant's: also those of the configuration it costs like,
     ``costs_like``); its evaluation costs what its cell's finished runs' did, else a like cell's. The
     figures are the machines' that trained those runs; where ``machines`` (the CPUs that trained each run,
-    by key) and ``here`` (this CPU) are given, the cell's and then the like cells' runs trained on this
-    CPU alone come first, since the CPUs of this project's machines train at rates far apart.
+    by key) and ``here`` (this CPU) are given, for both figures the cell's and then the like cells' runs
+    trained on this CPU alone come first, since the CPUs of this project's machines train at rates far apart.
     """
 
     def cell(key: str) -> tuple[str, str]:
@@ -448,12 +448,15 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
     def ours(key: str) -> bool:
         return (machines or {}).get(key) == [here]
 
-    def rate(match, only_here: bool = False) -> float | None:
-        done = [s["train_wall_s"] / s["steps"] for k, ss in finished.items() if match(*k)
-                for s in ss if s.get("train_wall_s") and s.get("steps")
-                and (not only_here or ours(f"{k[0]}/{k[1]}/s{s.get('seed')}"))]
-        return _mean(done) if done else _mean([w / n for k, (n, w) in started.items() if n > 0
-                                               and match(*cell(k)) and (not only_here or ours(k))])
+    def done(match, only_here: bool) -> list[dict]:
+        return [s for k, ss in finished.items() if match(*k) for s in ss
+                if not only_here or ours(f"{k[0]}/{k[1]}/s{s.get('seed')}")]
+
+    def rate(match, only_here: bool) -> float | None:
+        per = [s["train_wall_s"] / s["steps"] for s in done(match, only_here)
+               if s.get("train_wall_s") and s.get("steps")]
+        return _mean(per) if per else _mean([w / n for k, (n, w) in started.items() if n > 0
+                                             and match(*cell(k)) and (not only_here or ours(k))])
 
     total, unknown = 0.0, []
     for run in runs:
@@ -463,16 +466,17 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
         def like(c: str, n: str, run: Run = run) -> bool:
             return c in (run.config, costs_like(run.config)) and n in CELLS and _like(CELLS[n], run.cell)
 
+        order = [(m, h) for h in (True, False) for m in (same, like) if here is not None or not h]
         step, wall = started.get(run.key, (0, 0.0))
         per_step = wall / step if step > 0 else None
-        for match, only_here in ((same, True), (like, True), (same, False), (like, False)):
-            if per_step is None and (here is not None or not only_here):
+        for match, only_here in order:
+            if per_step is None:
                 per_step = rate(match, only_here)
         if per_step is None:
             unknown.append(run)
             continue
-        evals = [[s.get("eval_wall_s") for k, ss in finished.items() if m(*k) for s in ss] for m in (same, like)]
-        total += per_step * max(0, run.steps - step) + (_mean(evals[0]) or _mean(evals[1]) or 0.0)
+        evals = [_mean([s.get("eval_wall_s") for s in done(m, h)]) for m, h in order]
+        total += per_step * max(0, run.steps - step) + next((e for e in evals if e), 0.0)
     return total, unknown
 
 

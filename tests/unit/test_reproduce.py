@@ -382,6 +382,12 @@ def test_the_compute_left_takes_the_rates_of_runs_trained_on_this_cpu_first():
     mppi = [runs["paper/arbitrary-mppi/s2"]]
     assert rp.compute_left(mppi, done, started, machines, slow)[0] == pytest.approx(0.24 * 100_000 + 800.0)
     assert rp.compute_left(mppi, done, started, machines, "another CPU")[0] == pytest.approx(8_000.0 + 800.0)
+    # a run finished here: its evaluation's time too is this CPU's
+    done[("paper", "arbitrary-maxdiff")].append({"seed": 1, "steps": 100_000, "train_wall_s": 24_000.0,
+                                                 "eval_wall_s": 2_000.0})
+    assert rp.compute_left(s2, done, {}, machines, slow)[0] == pytest.approx(24_000.0 + 2_000.0)
+    assert rp.compute_left(s2, done, {}, machines, fast)[0] == pytest.approx(7_000.0 + 700.0)
+    assert rp.compute_left(s2, done, {})[0] == pytest.approx(15_500.0 + 1_350.0)  # every CPU's, as before
 
 
 def test_the_page_names_the_runs_resumed_on_another_cpu():
