@@ -468,10 +468,8 @@ def compute_left(runs: Sequence[Run], finished: dict[tuple[str, str], list[dict]
 
         order = [(m, h) for h in (True, False) for m in (same, like) if here is not None or not h]
         step, wall = started.get(run.key, (0, 0.0))
-        per_step = wall / step if step > 0 else None
-        for match, only_here in order:
-            if per_step is None:
-                per_step = rate(match, only_here)
+        per_step = wall / step if step > 0 else next(
+            (r for m, h in order if (r := rate(m, h)) is not None), None)
         if per_step is None:
             unknown.append(run)
             continue

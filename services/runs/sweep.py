@@ -42,6 +42,7 @@ variants that ran the same cells).
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import re
@@ -438,14 +439,20 @@ class Sweep:
                 elif (got := kp.checkpoint_progress(d)) is not None:
                     key = f"{config}/{cell}/{seed}"
                     started[key] = max(started.get(key, got), got)
-        from bench.procstat import cpu_model
-
         machines: dict[str, list[str]] = {}
         for base in (self.keep, self.sweep):
             for key, cpus in (run_commits(base, "machines") if base is not None else {}).items():
                 machines[key] = list(dict.fromkeys(machines.get(key, []) + cpus))
         return rp.compute_left(left, {k: list(v.values()) for k, v in finished.items()}, started, machines,
-                               cpu_model())
+                               self.cpu)
+
+    @functools.cached_property
+    def cpu(self) -> str:
+        """The CPU this sweep trains on (``procstat.cpu_model``), read once: noted for each run it starts,
+        and the one whose runs' rates the compute estimate takes first."""
+        from bench.procstat import cpu_model
+
+        return cpu_model()
 
     def request_stop(self, *_):
         self._stop.set()
@@ -453,14 +460,12 @@ class Sweep:
     def run(self) -> Outcome:
         import shutil
 
-        from bench.procstat import cpu_model
         from bench.results import commit as current_commit
 
         check_settings(self.sweep, self.opts.settings())
         if self.keep is not None:
             check_settings(self.keep, self.opts.settings(), flag="--keep")
         commit = current_commit()
-        machine = cpu_model()
         res = Outcome()
         todo = []
         restored = 0
@@ -514,7 +519,7 @@ class Sweep:
                     except OSError:
                         os.close(fd)
                         raise
-                    note_start(self.sweep, run, commit, machine)
+                    note_start(self.sweep, run, commit, self.cpu)
                     started += 1
                     self.say(f"{started}/{total} start {run.key} ({how}, {run.steps:,} steps)")
                     running.append(_Child(run, args, self.log_path(run), fd, from_step=from_step))
